@@ -63,7 +63,8 @@ class Dataset:
         if bad.any():
             row = int(np.argmax(bad))
             raise DataError(
-                f"{self.source}: unknown action id {self.u[row]} at row {row}; action ids are 0..{system.n_actions - 1} "
+                f"{self.source}: unknown action id {self.u[row]} at row {row}; "
+                f"action ids are 0..{system.n_actions - 1} "
                 f"for actions {list(system.action_names)}"
             )
         inside = system.state_space.contains(self.x)
@@ -161,7 +162,8 @@ def load_data_file(path: str | Path, state_dim: int) -> Dataset:
         parts = ln.split(",")
         if len(parts) != n_cols:
             raise DataError(
-                f"{p}: row {i} has {len(parts)} columns, expected {n_cols} (x_1..x_{state_dim}, u, x+_1..x+_{state_dim})"
+                f"{p}: row {i} has {len(parts)} columns, expected {n_cols} "
+                f"(x_1..x_{state_dim}, u, x+_1..x+_{state_dim})"
             )
         try:
             rows.append([float(v) for v in parts])

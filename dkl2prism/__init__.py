@@ -1,0 +1,45 @@
+"""dkl2prism: from data to a controller with formal guarantees.
+
+Stages (one subpackage each, read ``pipeline.py`` for the whole method):
+    systems, data   the problem: dynamics, noise, X, samples (x, u, x+)
+    learning        GP / NN-GP / F-DKL / S-DKL models (+ limited variants), calibration
+    partition       grid and refined partitions of X, point location
+    bounds          CROWN relaxation, posterior mean/variance bounds, Gaussian transition intervals
+    abstraction     the IMDP over the partition
+    imdp            the IMDP artifact and its files (Storm DRN, PRISM explicit)
+    spec            LTLf → DFA (MONA), product IMDP × DFA
+    synthesis       Storm robust strategy, lower/upper satisfaction probabilities
+    strategy        Controller: continuous state → action, tracking the DFA
+    refine, validate, plots, io, cli
+
+Public verbs: ``load_task``, ``run_task``, ``load_run``; artifacts: ``Task``, ``Run``, ``Controller``.
+"""
+
+from __future__ import annotations
+
+__version__ = "0.1.0"
+
+from typing import TYPE_CHECKING, Any
+
+if TYPE_CHECKING:
+    from dkl2prism.config import Task, load_task
+    from dkl2prism.runner import Run, load_run, run_task
+    from dkl2prism.strategy import Controller
+
+__all__ = ["Controller", "Run", "Task", "__version__", "load_run", "load_task", "run_task"]
+
+
+def __getattr__(name: str) -> Any:  # lazy: `import dkl2prism` stays cheap (no torch, no stormpy)
+    if name in ("Task", "load_task"):
+        from dkl2prism import config
+
+        return getattr(config, name)
+    if name in ("Run", "load_run", "run_task"):
+        from dkl2prism import runner
+
+        return getattr(runner, name)
+    if name == "Controller":
+        from dkl2prism.strategy import Controller
+
+        return Controller
+    raise AttributeError(f"module 'dkl2prism' has no attribute {name!r}")

@@ -1,0 +1,3 @@
+from dkl2prism.cli import main
+
+raise SystemExit(main())

@@ -1,0 +1,246 @@
+"""The whole method of the paper, stage by stage: data → model → bounds → IMDP → DFA → product →
+Storm → strategy → (refinement) → summary. Read top to bottom.
+
+Each stage takes and returns artifacts (frozen dataclasses over arrays). Finished stages are cached in
+the run directory, keyed by a hash of everything they depend on, so a re-run (after Ctrl-C, or with
+one setting changed) recomputes only what changed.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from dkl2prism import __version__
+from dkl2prism.config import Task
+from dkl2prism.data import Dataset, load_data_file, simulate, split_for_task
+from dkl2prism.errors import ConfigError
+from dkl2prism.imdp import IMDP
+from dkl2prism.partition import Partition
+from dkl2prism.report import Reporter
+from dkl2prism.strategy import NO_ACTION, StrategyTables
+
+SUMMARY_FIELDS = ("states", "actions", "transitions", "product_states", "q_yes", "q_no", "q_maybe")
+
+
+# ---------------------------------------------------------------------------------------------------
+# Artifacts of the abstraction stage
+
+
+@dataclass(frozen=True)
+class CellBounds:
+    """Posterior mean/variance bounds of f(x, a) over every cell: arrays (n_actions, n_cells, n)."""
+
+    mean_lo: np.ndarray
+    mean_hi: np.ndarray
+    var_lo: np.ndarray
+    var_hi: np.ndarray
+
+    def take(self, cells: np.ndarray) -> CellBounds:
+        return CellBounds(*(getattr(self, f.name)[:, cells] for f in dataclasses.fields(self)))
+
+    @staticmethod
+    def concat(parts: list[CellBounds]) -> CellBounds:
+        return CellBounds(
+            *(np.concatenate([getattr(p, f.name) for p in parts], axis=1) for f in dataclasses.fields(CellBounds))
+        )
+
+
+@dataclass(frozen=True)
+class Round:
+    """One abstraction + synthesis round (the initial one, then one per refinement)."""
+
+    index: int
+    partition: Partition
+    cell_bounds: CellBounds
+    relaxations: tuple[Any, ...] | None  # per action LinearRelaxation (None for the GP)
+    imdp: IMDP
+    tables: StrategyTables
+    summary: dict[str, Any]
+
+
+# ---------------------------------------------------------------------------------------------------
+
+
+def load_data(task: Task) -> Dataset:
+    path = task.data_path()
+    if path is None:
+        total = task.data.n_per_action + task.data.n_holdout
+        return simulate(task.system, total, task.seed)
+    data = load_data_file(path, task.system.dim)
+    data.check_against(task.system, task.data.n_pred)
+    return data
+
+
+def learn(task: Task, data: Dataset, rep: Reporter) -> Any:
+    """Train the task's model kind (or load the pretrained model the task names)."""
+    from dkl2prism.learning import load_model, train_model
+
+    if task.model.pretrained:
+        p = Path(task.model.pretrained)
+        p = p if p.is_absolute() else Path(task.source).parent / p
+        rep.info(f"  loading pretrained model from {p}")
+        return load_model(p)
+    d_a, d_pred, d_hold = split_for_task(data, task.data.n_per_action, task.data.n_pred, task.data.n_holdout, task.seed)
+    return train_model(task.model, task.system, d_a, d_pred, d_hold, task.seed, progress=rep.progress("learn"))
+
+
+def relax(model: Any, partition: Partition) -> tuple[Any, ...] | None:
+    """CROWN linear relaxation of each action's network over every cell (None for the plain GP)."""
+    from dkl2prism.bounds import relax_network
+
+    if all(ap.network is None for ap in model.actions):
+        return None
+    return tuple(relax_network(ap.network, partition.lower, partition.upper) for ap in model.actions)
+
+
+def bound_posteriors(model: Any, partition: Partition, relaxations: tuple[Any, ...] | None) -> CellBounds:
+    from dkl2prism.bounds.kernel import action_posterior_bounds
+
+    parts = []
+    for a, ap in enumerate(model.actions):
+        r = None if relaxations is None else relaxations[a]
+        parts.append(action_posterior_bounds(ap, partition.lower, partition.upper, relaxation=r))
+    return CellBounds(
+        mean_lo=np.stack([p.mean_lo for p in parts]),
+        mean_hi=np.stack([p.mean_hi for p in parts]),
+        var_lo=np.stack([p.var_lo for p in parts]),
+        var_hi=np.stack([p.var_hi for p in parts]),
+    )
+
+
+def abstract(task: Task, partition: Partition, cb: CellBounds, rep: Reporter) -> IMDP:
+    from dkl2prism.abstraction import build_imdp
+
+    return build_imdp(
+        partition, cb.mean_lo, cb.mean_hi, cb.var_lo, cb.var_hi, task.system.noise_var,
+        task.system.action_names, truncation=task.abstraction.truncation, progress=rep.progress("transitions"),
+    )
+
+
+def make_dfa(task: Task) -> Any:
+    from dkl2prism.spec import ltlf_to_dfa
+
+    return ltlf_to_dfa(task.formula, tuple(task.regions))
+
+
+def synthesize_round(
+    task: Task, partition: Partition, imdp: IMDP, dfa: Any, rep: Reporter
+) -> tuple[StrategyTables, int]:
+    """Product with the DFA, Storm's robust strategy, p̌ and p̂ per product state."""
+    from dkl2prism.spec import build_product
+    from dkl2prism.synthesis import synthesize
+
+    with rep.stage("product", "product IMDP × DFA"):
+        product = build_product(imdp, dfa)
+    rep.debug(f"product: {product.n_states} states")
+    with rep.stage("synthesis", f"Storm robust synthesis (precision {task.synthesis.precision:g})"):
+        result = synthesize(product, precision=task.synthesis.precision)
+    strategy, p_lo, p_hi = result.dense_tables(product, partition.n_cells, dfa.n_states)
+    letters = cell_letters(partition, dfa)
+    tables = StrategyTables(
+        partition=partition, action_names=task.system.action_names, dfa_delta=np.asarray(dfa.delta),
+        dfa_initial=int(dfa.initial), dfa_accepting=np.asarray(dfa.accepting, dtype=bool),
+        dfa_rejecting=np.asarray(dfa.rejecting, dtype=bool), cell_letter=letters,
+        strategy=np.where(np.isnan(p_lo), NO_ACTION, strategy).astype(np.int64), p_lo=p_lo, p_hi=p_hi,
+    )
+    return tables, int(product.n_states)
+
+
+def cell_letters(partition: Partition, dfa: Any) -> np.ndarray:
+    """Letter (bitmask over the DFA's propositions) of each cell; regions the formula ignores read as ∅."""
+    bit = np.zeros(len(partition.propositions) + 1, dtype=np.int64)  # index label+1; label -1 → 0
+    for i, p in enumerate(partition.propositions):
+        if p in dfa.propositions:
+            bit[i + 1] = 1 << dfa.propositions.index(p)
+    return bit[partition.label + 1]
+
+
+def terminal_propositions(dfa: Any) -> list[str]:
+    """Propositions whose region ends every run (entering it decides the DFA from every live state)."""
+    live = ~(np.asarray(dfa.accepting) | np.asarray(dfa.rejecting))
+    out = []
+    for i, p in enumerate(dfa.propositions):
+        nxt = np.asarray(dfa.delta)[live, 1 << i]
+        if live.any() and np.all(~live[nxt]):
+            out.append(p)
+    return out
+
+
+def classify(task: Task, tables: StrategyTables) -> dict[str, float]:
+    """Q^yes / Q^no / Q^? as shares of the volume of X."""
+    p_lo, p_hi = tables.cell_bounds()
+    vol = tables.partition.volumes
+    total = task.system.state_space.volume
+    thr = task.synthesis.threshold
+    yes = p_lo >= thr
+    no = (p_hi < thr) & ~yes
+    return {
+        "q_yes": float(vol[yes].sum() / total),
+        "q_no": float(vol[no].sum() / total),
+        "q_maybe": float(vol[~yes & ~no].sum() / total),
+    }
+
+
+def round_summary(task: Task, partition: Partition, imdp: IMDP, tables: StrategyTables, product_states: int,
+                  dfa: Any, timings: dict[str, float]) -> dict[str, Any]:
+    terminal = terminal_propositions(dfa)
+    term_idx = [partition.propositions.index(p) for p in terminal if p in partition.propositions]
+    in_terminal = np.isin(partition.label, term_idx)
+    merged = int((~in_terminal).sum()) + len({int(v) for v in partition.label[in_terminal]})
+    s: dict[str, Any] = {
+        "cells": partition.n_cells,
+        "states": merged,
+        "imdp_states": imdp.n_states,
+        "actions": len(task.system.action_names),
+        "transitions": imdp.n_transitions,
+        "product_states": product_states,
+    }
+    s.update(classify(task, tables))
+    s["timings_s"] = {k: round(v, 3) for k, v in timings.items()}
+    return s
+
+
+def summary_header(task: Task, model: Any) -> dict[str, Any]:
+    return {
+        "version": __version__,
+        "spec": task.name,
+        "spec_file": task.source,
+        "formula": task.formula,
+        "system": task.system.name,
+        "model": task.model.kind,
+        "seed": task.seed,
+        "threshold": task.synthesis.threshold,
+        "calibration": getattr(model, "calibration_summary", lambda: {})(),
+    }
+
+
+def write_json(path: Path, obj: Any) -> None:
+    from dkl2prism.io.atomic import atomic_write_text
+
+    atomic_write_text(path, json.dumps(obj, indent=2, sort_keys=False, default=_json_default) + "\n")
+
+
+def _json_default(o: Any) -> Any:
+    if isinstance(o, np.integer):
+        return int(o)
+    if isinstance(o, np.floating):
+        return float(o)
+    if isinstance(o, np.ndarray):
+        return o.tolist()
+    raise TypeError(f"not JSON serialisable: {type(o).__name__}")
+
+
+def check_task_runs(task: Task) -> None:
+    if task.data.file is None and not task.system.has_simulator:
+        raise ConfigError(f"task '{task.name}' has neither a simulator nor a data file")
+
+
+def now() -> float:
+    return time.perf_counter()

@@ -1,0 +1,288 @@
+"""Driving a task end to end in a run directory, and reading a finished run back.
+
+Run directory layout (all written atomically; ``manifest.json`` last):
+    task.toml          the task as given          environment.json  versions, machine, seed
+    model/             the learned model          stages/           cached stage outputs (npz + json)
+    imdp.drn, imdp.tra, imdp.sta, imdp.lab        the (last round's) IMDP
+    controller.npz     partition, DFA, strategy, p̌, p̂ (what Controller needs)
+    summary.json       figures of every round     *.png             plots
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import json
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from dkl2prism import pipeline as pl
+from dkl2prism.config import Task, load_task
+from dkl2prism.errors import Dkl2PrismError, RunDirError
+from dkl2prism.partition import Partition, grid_partition
+from dkl2prism.report import Reporter
+from dkl2prism.strategy import Controller, StrategyTables
+
+
+@dataclass(frozen=True)
+class Run:
+    """A finished run: its directory, summary and strategy tables."""
+
+    directory: Path
+    summary: dict[str, Any]
+    tables: StrategyTables
+
+    def controller(self) -> Controller:
+        return Controller(self.tables)
+
+    def bounds(self, x: np.ndarray) -> tuple[float, float] | tuple[np.ndarray, np.ndarray]:
+        """(p̌, p̂) of the cell containing x, from the initial DFA state (arrays for a batch of points)."""
+        x = np.asarray(x, dtype=np.float64)
+        single = x.ndim == 1
+        cells = self.tables.partition.locate(x.reshape(1, -1) if single else x)
+        s = self.tables.initial_dfa_state(cells)
+        lo, hi = self.tables.p_lo[cells, s], self.tables.p_hi[cells, s]
+        return (float(lo[0]), float(hi[0])) if single else (lo, hi)
+
+    def task(self) -> Task:
+        return load_task(self.directory / "task.toml")
+
+
+def load_run(directory: str | Path) -> Run:
+    from dkl2prism.io.rundir import RunDir, load_summary
+
+    d = Path(directory)
+    RunDir.open(d)  # raises RunDirError: not a run dir / incomplete / incompatible version
+    summary = load_summary(d / "summary.json")
+    return Run(d, summary, StrategyTables.load(d / "controller.npz"))
+
+
+# ---------------------------------------------------------------------------------------------------
+
+
+def _hash(*parts: Any) -> str:
+    h = hashlib.sha256()
+    for p in parts:
+        if isinstance(p, np.ndarray):
+            h.update(np.ascontiguousarray(p).tobytes())
+            h.update(str(p.shape).encode())
+        else:
+            h.update(json.dumps(p, sort_keys=True, default=str).encode())
+        h.update(b"|")
+    return h.hexdigest()[:20]
+
+
+def run_task(task: Task, out: Path, rep: Reporter | None = None, plots: bool = True) -> Run:
+    """Run the task in ``out`` (created or resumed) and return the finished run."""
+    from dkl2prism.io.rundir import RunDir
+
+    rep = rep or Reporter()
+    t_start = time.perf_counter()
+    pl.check_task_runs(task)
+    dfa = pl.make_dfa(task)  # cheap, and fails early on a bad formula
+    rd = RunDir.create(out, Path(task.source).read_text() if task.source else "", {"task": task.name})
+    rd.record_environment()
+    rep.info(f"dkl2prism: task '{task.name}' ({task.system.name}, {task.model.kind}, formula {task.formula}) → {out}")
+
+    # -- data + learning ------------------------------------------------------------------------
+    raw = task.raw
+    learn_key = _hash("learn", task.system.name, raw.get("data", {}), dataclasses.asdict(task.model),
+                      task.seed, _file_digest(task.data_path()))
+    model_dir = out / "model"
+    model = None
+    if (model_dir / "manifest.json").is_file() and rd.has_stage("learn", learn_key):
+        from dkl2prism.learning import load_model
+
+        with rep.stage("learn", "learning", cached=True):
+            model = load_model(model_dir)
+    if model is None:
+        with rep.stage("data", "data"):
+            data = pl.load_data(task)
+        rep.debug(f"{len(data.x)} samples ({data.source})")
+        with rep.stage("learn", f"training {task.model.kind} ({len(task.system.action_names)} actions)"):
+            model = pl.learn(task, data, rep)
+        model.save(model_dir)
+        rd.save_stage("learn", learn_key, {}, {"train_s": getattr(model, "train_s", None)})
+    _calibration_warning(task, model, rep)
+
+    partition = grid_partition(task.system.state_space, task.grid_step, task.regions)
+    rep.info(f"  partition: {partition.n_cells} cells, grid {partition.grid_shape.tolist()}")
+    round0 = _abstract_and_solve(task, rd, rep, model, partition, dfa, learn_key, index=0, parent=None)
+    rounds = [round0]
+
+    # -- refinement -----------------------------------------------------------------------------
+    if task.refine.rounds > 0:
+        from dkl2prism.refine import refine_partition
+
+        for k in range(1, task.refine.rounds + 1):
+            prev = rounds[-1]
+            with rep.stage("refine", f"refinement {k}/{task.refine.rounds}: choosing {task.refine.count} cells"):
+                plan = refine_partition(prev, task.refine.count)
+            r = _abstract_and_solve(task, rd, rep, model, plan.partition, dfa, learn_key, index=k, parent=(prev, plan))
+            rounds.append(r)
+
+    last = rounds[-1]
+    # -- outputs --------------------------------------------------------------------------------
+    with rep.stage("export", "writing IMDP (DRN, PRISM), strategy and summary"):
+        from dkl2prism.imdp.drn import write_drn
+        from dkl2prism.imdp.prism import write_prism
+
+        write_drn(last.imdp, out / "imdp.drn")
+        write_prism(last.imdp, out / "imdp")
+        last.tables.save(out / "controller.npz")
+    summary = pl.summary_header(task, model)
+    summary.update({k: v for k, v in round0.summary.items()})
+    summary["timings_s"] = dict(round0.summary["timings_s"])
+    summary["timings_s"]["learn"] = round(rep.timings.get("learn", 0.0), 3)
+    summary["timings_s"]["total"] = round(time.perf_counter() - t_start, 3)
+    summary["refinements"] = [r.summary for r in rounds[1:]]
+    summary["final"] = {k: last.summary[k] for k in ("cells", "states", "q_yes", "q_no", "q_maybe")}
+    if plots:
+        with rep.stage("plots", "plots"):
+            from dkl2prism.plots import plot_run
+
+            summary["plots"] = plot_run(task, last.tables, out)
+    pl.write_json(out / "summary.json", summary)
+    rd.write_manifest(["summary.json", "controller.npz", "imdp.drn", "imdp.tra", "imdp.sta", "imdp.lab"])
+    return Run(out, summary, last.tables)
+
+
+def _abstract_and_solve(task: Task, rd: Any, rep: Reporter, model: Any, partition: Partition, dfa: Any,
+                        learn_key: str, index: int, parent: tuple[Any, Any] | None) -> pl.Round:
+    timings: dict[str, float] = {}
+    tag = "" if index == 0 else f" (round {index})"
+    part_key = _hash(learn_key, partition.lower, partition.upper)
+
+    def timed(name: str, what: str, fn):  # noqa: ANN001, ANN202
+        t0 = time.perf_counter()
+        with rep.stage(name, what + tag):
+            res = fn()
+        timings[name] = timings.get(name, 0.0) + time.perf_counter() - t0
+        return res
+
+    # relaxation + posterior bounds: computed for new cells only in a refinement round
+    if parent is None:
+        relax_key = _hash("relax", part_key)
+        relaxations = timed("relaxation", f"CROWN relaxation of {len(model.actions)} networks over "
+                                          f"{partition.n_cells} cells", lambda: pl.relax(model, partition))
+        cb_key = _hash("posterior", relax_key)
+        if rd.has_stage("posterior", cb_key):
+            arrays, _ = rd.load_stage("posterior", cb_key)
+            cb = pl.CellBounds(**arrays)
+            timings["posterior_bounds"] = 0.0
+        else:
+            cb = timed("posterior_bounds", "posterior mean/variance bounds", lambda: pl.bound_posteriors(
+                model, partition, relaxations))
+            rd.save_stage("posterior", cb_key, dataclasses.asdict(cb), {})
+    else:
+        from dkl2prism.refine import bounds_for_refined
+
+        prev, plan = parent
+        relaxations, cb = timed("posterior_bounds", f"bounds for {plan.n_new} new cells",
+                                lambda: bounds_for_refined(model, prev, plan))
+        timings.setdefault("relaxation", 0.0)
+    imdp = timed("transitions", f"transition intervals ({len(model.actions)} actions × {partition.n_cells} cells)",
+                 lambda: pl.abstract(task, partition, cb, rep))
+    rep.debug(f"IMDP: {imdp.n_states} states, {imdp.n_rows} rows, {imdp.n_transitions} transitions")
+    t0 = time.perf_counter()
+    tables, n_product = pl.synthesize_round(task, partition, imdp, dfa, rep)
+    timings["product_and_synthesis"] = time.perf_counter() - t0
+    timings["product"] = rep.timings.get("product", 0.0)
+    timings["synthesis"] = rep.timings.get("synthesis", 0.0)
+    summary = pl.round_summary(task, partition, imdp, tables, n_product, dfa, timings)
+    rep.info(f"  round {index}: {summary['states']} states, Q^yes {100 * summary['q_yes']:.2f} %, "
+             f"Q^no {100 * summary['q_no']:.2f} %, Q^? {100 * summary['q_maybe']:.2f} %")
+    return pl.Round(index, partition, cb, relaxations, imdp, tables, summary)
+
+
+def _calibration_warning(task: Task, model: Any, rep: Reporter) -> None:
+    ok = getattr(model, "calibrated_ok", True)
+    if not ok:
+        rep.warn("!" * 78)
+        rep.warn(f"the learned model is NOT calibrated: held-out 2-sigma coverage below "
+                 f"{task.model.coverage_required}. Its guarantees rest on over-confident uncertainty.")
+        rep.warn(f"calibration: {getattr(model, 'calibration_summary', lambda: {})()}")
+        rep.warn("!" * 78)
+
+
+def _file_digest(path: Path | None) -> str | None:
+    if path is None:
+        return None
+    try:
+        return hashlib.sha256(path.read_bytes()).hexdigest()
+    except OSError:
+        return None
+
+
+def print_summary_table(summary: dict[str, Any]) -> str:
+    rows = [("initial", summary)] + [(f"refinement {i + 1}", r) for i, r in enumerate(summary.get("refinements", []))]
+    head = f"{'round':<14}{'cells':>8}{'states':>8}{'product':>9}{'Q^yes %':>9}{'Q^no %':>9}{'Q^? %':>9}{'time s':>9}"
+    lines = [f"task {summary.get('spec')}  model {summary.get('model')}  formula {summary.get('formula')}", head,
+             "-" * len(head)]
+    for name, r in rows:
+        t = sum(v for k, v in r.get("timings_s", {}).items() if k not in ("total", "learn", "product_and_synthesis"))
+        lines.append(f"{name:<14}{r['cells']:>8}{r['states']:>8}{r['product_states']:>9}{100 * r['q_yes']:>9.2f}"
+                     f"{100 * r['q_no']:>9.2f}{100 * r['q_maybe']:>9.2f}{t:>9.1f}")
+    tt = summary.get("timings_s", {})
+    lines.append(f"learning {tt.get('learn', 0):.1f} s, total {tt.get('total', 0):.1f} s")
+    return "\n".join(lines)
+
+
+# ---------------------------------------------------------------------------------------------------
+
+
+def export_run(run_dir: Path, fmt: str, to: Path | None) -> list[Path]:
+    """Re-export a finished run's IMDP (from its DRN, which is complete)."""
+    from dkl2prism.imdp.drn import read_drn, write_drn
+    from dkl2prism.imdp.prism import write_prism
+    from dkl2prism.io.rundir import RunDir
+
+    RunDir.open(run_dir)
+    src = run_dir / "imdp.drn"
+    if not src.is_file():
+        raise RunDirError(f"{run_dir} has no imdp.drn; re-run the task")
+    imdp = read_drn(src)
+    dest = to or run_dir
+    dest.mkdir(parents=True, exist_ok=True)
+    written = []
+    if fmt in ("drn", "all"):
+        if dest.resolve() != run_dir.resolve():
+            write_drn(imdp, dest / "imdp.drn")
+        written.append(dest / "imdp.drn")
+    if fmt in ("prism", "all"):
+        write_prism(imdp, dest / "imdp")
+        written += [dest / "imdp.tra", dest / "imdp.sta", dest / "imdp.lab"]
+    return written
+
+
+def check_file(path: Path, formula: str, precision: float, json_out: Path | None) -> str:
+    """Robust LTLf query with Storm on someone else's IMDP file."""
+    from dkl2prism.synthesis import check_imdp
+
+    if not path.is_file():
+        raise Dkl2PrismError(f"{path} does not exist")
+    if path.suffix == ".drn":
+        from dkl2prism.imdp.drn import read_drn
+
+        imdp = read_drn(path)
+    elif path.suffix in (".tra", ".lab", ".sta"):
+        from dkl2prism.imdp.prism import read_prism
+
+        imdp = read_prism(path.with_suffix(""))
+    else:
+        raise Dkl2PrismError(f"{path}: unknown IMDP file type '{path.suffix}'; give a .drn or .tra file")
+    res = check_imdp(imdp, formula, precision=precision)
+    lo, hi = np.asarray(res.cell_p_lo), np.asarray(res.cell_p_hi)
+    lines = [f"{path}: {imdp.n_states} states, {imdp.n_rows} choices, {imdp.n_transitions} transitions",
+             f"formula {formula}: over the {len(lo)} non-special states p_lo in [{np.nanmin(lo):.6f}, "
+             f"{np.nanmax(lo):.6f}], p_hi in [{np.nanmin(hi):.6f}, {np.nanmax(hi):.6f}]"]
+    if imdp.n_states <= 20:
+        for s in range(len(lo)):
+            lines.append(f"  state {s}: [{lo[s]:.6f}, {hi[s]:.6f}]")
+    if json_out is not None:
+        pl.write_json(json_out, {"p_lo": lo, "p_hi": hi, "action": np.asarray(res.cell_action)})
+    return "\n".join(lines)
