@@ -147,7 +147,9 @@ def load_data_file(path: str | Path, state_dim: int) -> Dataset:
         text = p.read_text()
     except UnicodeDecodeError:
         raise DataError(f"{p}: not a text CSV file") from None
-    lines = [ln for ln in text.splitlines() if ln.strip() and not ln.lstrip().startswith("#")]
+    numbered = [(k, ln) for k, ln in enumerate(text.splitlines(), start=1)
+                if ln.strip() and not ln.lstrip().startswith("#")]
+    lines = [ln for _, ln in numbered]
     if not lines:
         raise DataError(f"{p}: the file is empty")
     first = lines[0].split(",")
@@ -157,8 +159,8 @@ def load_data_file(path: str | Path, state_dim: int) -> Dataset:
     except ValueError:
         start = 1  # a header row
     n_cols = 2 * state_dim + 1
-    rows = []
-    for i, ln in enumerate(lines[start:], start=start + 1):
+    rows, line_no = [], []
+    for i, ln in numbered[start:]:
         parts = ln.split(",")
         if len(parts) != n_cols:
             raise DataError(
@@ -167,12 +169,21 @@ def load_data_file(path: str | Path, state_dim: int) -> Dataset:
             )
         try:
             rows.append([float(v) for v in parts])
+            line_no.append(i)
         except ValueError:
             bad = next(j for j, v in enumerate(parts) if not _is_float(v))
             raise DataError(f"{p}: row {i}, column {bad + 1} is not a number: {parts[bad].strip()!r}") from None
     if not rows:
         raise DataError(f"{p}: no data rows")
     arr = np.array(rows)
+    finite = np.isfinite(arr)
+    if not finite.all():
+        r = int(np.argmax(~finite.all(axis=1)))
+        c = int(np.argmax(~finite[r]))
+        raise DataError(
+            f"{p}: row {line_no[r]} (line {line_no[r]} of the file, header included), column {c + 1} is NaN or infinite "
+            f"({int((~finite.all(axis=1)).sum())} such rows); remove or repair them"
+        )
     return Dataset(arr[:, :state_dim], arr[:, state_dim], arr[:, state_dim + 1:], source=str(p))
 
 
