@@ -1,0 +1,66 @@
+"""Reproduce the paper's synthesis experiments (Table III and the 2D / 5D results) and time every stage.
+
+    .venv/bin/python benchmarks/paper_tables.py [--only dubins-s-dkl,...] [--validate]
+
+Writes benchmarks/results/<experiment>.json: the run's summary.json fields plus `validation`.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import platform
+import resource
+import sys
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+from dkl2prism.config import load_task  # noqa: E402
+from dkl2prism.report import Reporter  # noqa: E402
+from dkl2prism.runner import print_summary_table, run_task  # noqa: E402
+
+EXPERIMENTS = {
+    # name: (spec, model kind, refinements, refine count)
+    "sys2d-f-dkl": ("sys2d_phi2", "f-dkl", 2, 200),
+    "sys2d-s-dkl": ("sys2d_phi2", "s-dkl", 2, 200),
+    "dubins-gp": ("dubins_phi1", "gp", 2, 10_000),
+    "dubins-f-dkl": ("dubins_phi1", "f-dkl", 2, 10_000),
+    "dubins-s-dkl": ("dubins_phi1", "s-dkl", 2, 10_000),
+    "sys5d-s-dkl": ("sys5d_phi1", "s-dkl", 2, 10_000),
+}
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--only", default=",".join(EXPERIMENTS))
+    ap.add_argument("--validate", action="store_true")
+    ap.add_argument("--refinements", type=int)
+    args = ap.parse_args()
+    out_dir = ROOT / "benchmarks" / "results"
+    out_dir.mkdir(parents=True, exist_ok=True)
+    for name in args.only.split(","):
+        spec, kind, n_ref, count = EXPERIMENTS[name]
+        task = load_task(ROOT / "specs" / f"{spec}.toml").with_model_kind(kind)
+        task = task.with_refinement(n_ref if args.refinements is None else args.refinements, count)
+        run_dir = ROOT / "runs" / "bench" / name
+        t0 = time.perf_counter()
+        run = run_task(task, run_dir, Reporter(verbose=True))
+        wall = time.perf_counter() - t0
+        print(print_summary_table(run.summary))
+        result = dict(run.summary)
+        result["wall_s"] = wall
+        result["peak_rss_gb"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1e6
+        result["machine"] = f"{platform.machine()}, {__import__('os').cpu_count()} cores, {platform.python_version()}"
+        if args.validate:
+            from dkl2prism.validate import validate_run
+
+            rep = validate_run(run_dir, cells=60, runs=200, horizon=200, seed=0, rep=Reporter())
+            result["validation"] = {k: v for k, v in rep.items() if k != "rows"}
+        (out_dir / f"{name}.json").write_text(json.dumps(result, indent=2, default=float) + "\n")
+
+
+if __name__ == "__main__":
+    main()
