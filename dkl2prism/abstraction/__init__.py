@@ -1,0 +1,31 @@
+"""The IMDP abstraction of a learned model over a partition (paper §IV; soundness.md §1-2)."""
+
+from dkl2prism.abstraction.builder import (
+    LUMP_EPSILON,
+    OUTSIDE,
+    TRUNCATED,
+    Abstraction,
+    AbstractionReport,
+    RowBlock,
+    assemble_imdp,
+    build_abstraction,
+    build_imdp,
+    build_rows,
+    merge_blocks,
+    rebuild_after_split,
+)
+
+__all__ = [
+    "LUMP_EPSILON",
+    "OUTSIDE",
+    "TRUNCATED",
+    "Abstraction",
+    "AbstractionReport",
+    "RowBlock",
+    "assemble_imdp",
+    "build_abstraction",
+    "build_imdp",
+    "build_rows",
+    "merge_blocks",
+    "rebuild_after_split",
+]

@@ -1,0 +1,904 @@
+"""The IMDP abstraction: one interval row per (cell, action), sparse, sound (paper §IV; soundness.md §1-2).
+
+States: the partition's cells 0..N−1, then ``outside`` (N, leaving X) and ``truncated`` (N+1, the lump
+of dropped successors). Both special states are absorbing (one SINK_ACTION self-loop [1, 1]).
+
+Row (q, a), with the mean box [m_lo, m_hi] and posterior-variance box [v_lo, v_hi] of f(x, a) over q and
+total variance s² = v + noise per dimension:
+
+- successor cell q': [Π_d min h_d, Π_d max h_d] with h_d the 1-D mass of q' in dimension d
+  (the box is a product over dimensions and the per-dimension GPs and noises are independent, so the
+  extremes of a product of non-negative factors are the products of the factors' extremes);
+- ``outside``: [1 − max T(X | x), 1 − min T(X | x)] = [1 − Π(1 − min o_d), 1 − Π(1 − max o_d)] with o_d
+  the 1-D mass outside X_d, evaluated as sums of tails and −expm1(Σ log1p(−o_d)) (no cancellation);
+- sparse successors: only cells of the base-grid index box reached by [m_lo − kσ_max, m_hi + kσ_max]
+  are enumerated (σ_max = sqrt(v_hi + noise), k from the truncation level). The mass of every cell
+  outside that box is bounded soundly: such a cell lies, in some dimension d, in X_d left of the
+  box's lowest grid interval or right of its highest, so their total mass is at most
+  Σ_d [max mass of (X_lo_d, left edge)] + [max mass of (right edge, X_hi_d)] (union bound);
+- truncation: enumerated successors whose upper bound is below ``truncation`` are dropped too. The
+  dropped mass (enumerated + non-enumerated) goes to ``truncated`` with interval [δ, min(1, U)],
+  U = Σ dropped upper bounds + the non-enumerated bound (rounded up, and at least ε), δ = min(ε,
+  1 − Σ kept lower bounds) with ε = LUMP_EPSILON = 1e-300. Every distribution of the untruncated row
+  maps to one of the new row that moves mass only into ``truncated`` (value 0 for p̌, 1 for p̂), taking
+  any shortfall below δ from the kept successors' slack — which exists because δ ≤ 1 − Σ kept lower.
+  So p̌ (lump = failure) and p̂ (lump = success) both stay sound (storm.md). ε is tiny so that the
+  forced δ costs nothing measurable, and positive so that Storm accepts the row. If rounding made
+  Σ kept lower > 1 − δ, the row's largest lower bound is lowered (loosening a lower bound is sound).
+  A row that dropped nothing (all of X enumerated, nothing under the threshold) has no lump entry.
+
+Every lower bound is positive (soundness.md §2, storm.md): a positive true lower bound below the
+smallest normal double is stored as that double (the one deliberate rounding up, see
+dkl2prism.bounds.transitions).
+
+Refinement: :func:`build_rows` computes the rows of any subset of cells against the full partition, and
+:func:`rebuild_after_split` reuses every row of an unsplit cell whose box is unchanged and none of whose
+kept successors was split (the dropped-mass bound stays valid: children of a dropped or non-enumerated
+cell are covered by the same bound), recomputing only the rest. :func:`assemble_imdp` turns a complete
+:class:`RowBlock` into the :class:`~dkl2prism.imdp.IMDP`.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+
+import numpy as np
+from scipy import special
+
+from dkl2prism.bounds.transitions import (
+    EPS,
+    REL_SPECIAL,
+    TINY,
+    _interval_bounds_from_sigma,
+    complement_product_bounds,
+    outside_terms,
+)
+from dkl2prism.errors import ImdpError
+from dkl2prism.imdp import IMDP, SINK_ACTION
+from dkl2prism.partition import Partition
+
+OUTSIDE = "outside"
+TRUNCATED = "truncated"
+LUMP_EPSILON = 1e-300  # ε: the lump's lower bound (positive for Storm, negligible for the values)
+CHUNK_PAIRS = 1 << 21  # (row, candidate) pairs evaluated at once: bounds memory to a few hundred MB
+REACH_TAIL_SHARE = 1e-2  # the per-side tail beyond the reach box is below truncation·share/(2n)
+
+Progress = Callable[[int, int], None]
+
+
+@dataclass(frozen=True)
+class RowBlock:
+    """Interval rows for the (cell, action) pairs of ``cells`` (row i·A + a is cell cells[i], action a).
+
+    Columns refer to the states of a partition with ``n_cells`` cells: cells, then n_cells = outside,
+    n_cells + 1 = truncated. ``lump_hi`` is the truncated entry's upper bound per row (0: no lump).
+    The boxes the rows were built from are kept so that a rebuild can tell which rows are reusable.
+    """
+
+    cells: np.ndarray  # (C,) int64, ascending
+    n_actions: int
+    n_cells: int
+    row_ptr: np.ndarray  # (C·A + 1,)
+    col: np.ndarray  # (E,)
+    lo: np.ndarray  # (E,)
+    hi: np.ndarray  # (E,)
+    lump_hi: np.ndarray  # (C·A,)
+    boxes: np.ndarray  # (A, C, n, 4): mean_lo, mean_hi, var_lo, var_hi
+    noise_var: np.ndarray  # (n,)
+    truncation: float
+    n_candidates: int  # (row, successor) pairs evaluated
+    n_dropped: int  # enumerated successors dropped into the lump
+    seconds: float
+
+    @property
+    def n_rows(self) -> int:
+        return int(self.row_ptr.shape[0] - 1)
+
+    @property
+    def n_transitions(self) -> int:
+        return int(self.col.shape[0])
+
+
+@dataclass(frozen=True)
+class AbstractionReport:
+    n_states: int
+    n_rows: int
+    n_transitions: int
+    n_candidates: int
+    n_dropped: int
+    rows_with_lump: int
+    max_lump_upper: float  # the largest per-step probability the truncation can cost
+    seconds: float
+
+    @staticmethod
+    def of(block: RowBlock, n_states: int) -> AbstractionReport:
+        return AbstractionReport(
+            n_states=n_states,
+            n_rows=block.n_rows,
+            n_transitions=block.n_transitions,
+            n_candidates=block.n_candidates,
+            n_dropped=block.n_dropped,
+            rows_with_lump=int(np.count_nonzero(block.lump_hi)),
+            max_lump_upper=float(block.lump_hi.max()) if block.lump_hi.size else 0.0,
+            seconds=block.seconds,
+        )
+
+
+# ---------------------------------------------------------------------------------------------------
+# Partition index: per-dimension interval tables over the base grid
+
+
+@dataclass(frozen=True)
+class _GridIndex:
+    """Per dimension d: the distinct intervals [u_lo, u_hi] of the cells, sorted by base-grid index,
+    with ``start[d][g]`` the first one in grid interval g and ``iv[:, d]`` each cell's interval."""
+
+    grid_shape: np.ndarray  # (n,)
+    x_lo: np.ndarray  # (n,)
+    x_hi: np.ndarray  # (n,)
+    step: np.ndarray  # (n,)
+    u_lo: tuple[np.ndarray, ...]
+    u_hi: tuple[np.ndarray, ...]
+    start: tuple[np.ndarray, ...]  # (G_d + 1,)
+    iv: np.ndarray  # (N, n)
+    left_edge: tuple[np.ndarray, ...]  # (G_d,) max upper end of the cells in grid intervals ≤ g
+    right_edge: tuple[np.ndarray, ...]  # (G_d,) min lower end of the cells in grid intervals ≥ g
+    plain: bool  # the partition is the base grid itself, cell i = grid cell i
+    order: np.ndarray  # cells sorted by grid cell
+    grid_start: np.ndarray  # (n_grid,) first position in ``order`` of each grid cell
+    grid_count: np.ndarray  # (n_grid,)
+    max_count: int
+
+
+def _grid_index(partition: Partition) -> _GridIndex:
+    n = partition.dim
+    shape = np.asarray(partition.grid_shape, dtype=np.int64)
+    n_grid = int(np.prod(shape))
+    N = partition.n_cells
+    gc = np.asarray(partition.grid_cell, dtype=np.int64)
+    if gc.min() < 0 or gc.max() >= n_grid:
+        raise ImdpError("partition.grid_cell refers to a grid cell outside the base grid")
+    gidx = np.stack(np.unravel_index(gc, tuple(shape)), axis=1)
+    u_lo, u_hi, start, left, right = [], [], [], [], []
+    iv = np.empty((N, n), dtype=np.int64)
+    x_lo = np.minimum(partition.state_space.lower, partition.lower.min(axis=0))
+    x_hi = np.maximum(partition.state_space.upper, partition.upper.max(axis=0))
+    for d in range(n):  # loop over dimensions only
+        keys = np.stack([gidx[:, d].astype(np.float64), partition.lower[:, d], partition.upper[:, d]], axis=1)
+        uniq, inverse = np.unique(keys, axis=0, return_inverse=True)  # sorted by grid index, then ends
+        iv[:, d] = inverse.reshape(-1)
+        g_of = uniq[:, 0].astype(np.int64)
+        u_lo.append(np.ascontiguousarray(uniq[:, 1]))
+        u_hi.append(np.ascontiguousarray(uniq[:, 2]))
+        start.append(np.searchsorted(g_of, np.arange(shape[d] + 1)).astype(np.int64))
+        hi_max = np.full(shape[d], -np.inf)
+        np.maximum.at(hi_max, g_of, uniq[:, 2])
+        lo_min = np.full(shape[d], np.inf)
+        np.minimum.at(lo_min, g_of, uniq[:, 1])
+        left.append(np.maximum.accumulate(np.maximum(hi_max, x_lo[d])))
+        right.append(np.minimum.accumulate(np.minimum(lo_min, x_hi[d])[::-1])[::-1])
+    plain = N == n_grid and bool(np.all(gc == np.arange(N)))
+    order = np.argsort(gc, kind="stable")
+    count = np.bincount(gc, minlength=n_grid).astype(np.int64)
+    gstart = np.concatenate([[0], np.cumsum(count)[:-1]]).astype(np.int64)
+    return _GridIndex(
+        grid_shape=shape,
+        x_lo=np.asarray(partition.state_space.lower, dtype=np.float64),
+        x_hi=np.asarray(partition.state_space.upper, dtype=np.float64),
+        step=np.asarray(partition.grid_step, dtype=np.float64),
+        u_lo=tuple(u_lo),
+        u_hi=tuple(u_hi),
+        start=tuple(start),
+        iv=iv,
+        left_edge=tuple(left),
+        right_edge=tuple(right),
+        plain=plain,
+        order=order,
+        grid_start=gstart,
+        grid_count=count,
+        max_count=int(count.max()),
+    )
+
+
+# ---------------------------------------------------------------------------------------------------
+# Input checks
+
+
+def _check_inputs(
+    partition: Partition,
+    mean_lo: np.ndarray,
+    mean_hi: np.ndarray,
+    var_lo: np.ndarray,
+    var_hi: np.ndarray,
+    noise_var: np.ndarray,
+    n_rows_cells: int,
+    truncation: float,
+) -> None:
+    n = partition.dim
+    shapes = {a.shape for a in (mean_lo, mean_hi, var_lo, var_hi)}
+    if len(shapes) != 1 or mean_lo.ndim != 3 or mean_lo.shape[1:] != (n_rows_cells, n):
+        raise ImdpError(
+            f"mean_lo, mean_hi, var_lo, var_hi must all have shape (n_actions, {n_rows_cells}, {n}) "
+            f"(actions × cells × state dimensions); got {sorted(shapes)}"
+        )
+    if mean_lo.shape[0] < 1:
+        raise ImdpError("the abstraction needs at least one action")
+    for name, arr in (("mean_lo", mean_lo), ("mean_hi", mean_hi), ("var_lo", var_lo), ("var_hi", var_hi)):
+        if not np.all(np.isfinite(arr)):
+            where = np.argwhere(~np.isfinite(arr))[0].tolist()
+            raise ImdpError(
+                f"{name} has a non-finite entry at (action, cell, dim) = {where}; the bounds "
+                "stage must give finite bounds"
+            )
+    if np.any(mean_lo > mean_hi):
+        where = np.argwhere(mean_lo > mean_hi)[0].tolist()
+        raise ImdpError(f"mean_lo > mean_hi at (action, cell, dim) = {where}")
+    if np.any(var_lo < 0) or np.any(var_lo > var_hi):
+        where = np.argwhere((var_lo < 0) | (var_lo > var_hi))[0].tolist()
+        raise ImdpError(
+            f"posterior variance bounds need 0 <= var_lo <= var_hi; violated at (action, cell, dim) = {where}"
+        )
+    if noise_var.shape != (n,) or not np.all(np.isfinite(noise_var)) or np.any(noise_var <= 0):
+        raise ImdpError(f"noise_var must be {n} positive finite variances, got {noise_var.tolist()}")
+    if not (0.0 <= truncation < 1.0):
+        raise ImdpError(
+            f"truncation must be in [0, 1) (a probability threshold, e.g. 1e-9), got {truncation}"
+        )
+
+
+def _reach_factor(truncation: float, n: int) -> float:
+    """k with Q(k) = truncation·share/(2n): the tails beyond the reach box are far below the threshold."""
+    q = min(max(truncation * REACH_TAIL_SHARE / (2 * n), 1e-300), 0.25)
+    return float(-special.ndtri(q))
+
+
+# ---------------------------------------------------------------------------------------------------
+# Rows
+
+
+def build_rows(
+    partition: Partition,
+    cells: np.ndarray | None,
+    mean_lo: np.ndarray,
+    mean_hi: np.ndarray,
+    var_lo: np.ndarray,
+    var_hi: np.ndarray,
+    noise_var: np.ndarray,
+    truncation: float = 1e-9,
+    progress: Progress | None = None,
+) -> RowBlock:
+    """Interval rows of the given cells (all cells if None) against every cell of ``partition``.
+
+    mean_lo … var_hi: (n_actions, len(cells), n) bounds of the posterior mean and posterior variance
+    of f(x, a) over each of those cells; noise_var (n,) the system noise (total variance = posterior
+    + noise). ``progress(rows_done, rows_total)`` is called after each chunk.
+    """
+    t0 = time.perf_counter()
+    N, n = partition.n_cells, partition.dim
+    cell_ids = (
+        np.arange(N, dtype=np.int64) if cells is None else np.asarray(cells, dtype=np.int64).reshape(-1)
+    )
+    if cell_ids.size and (cell_ids.min() < 0 or cell_ids.max() >= N or np.any(np.diff(cell_ids) <= 0)):
+        raise ImdpError(f"cells must be ascending distinct indices in 0..{N - 1}")
+    mean_lo, mean_hi, var_lo, var_hi = (
+        np.asarray(t, dtype=np.float64) for t in (mean_lo, mean_hi, var_lo, var_hi)
+    )
+    noise = np.asarray(noise_var, dtype=np.float64).reshape(-1)
+    _check_inputs(partition, mean_lo, mean_hi, var_lo, var_hi, noise, cell_ids.size, float(truncation))
+    A = mean_lo.shape[0]
+    C = cell_ids.size
+    index = _grid_index(partition)
+
+    # rows in (cell, action) order: row i·A + a
+    def rows_of(arr: np.ndarray) -> np.ndarray:
+        return np.ascontiguousarray(arr.transpose(1, 0, 2).reshape(C * A, n))
+
+    m_lo, m_hi = rows_of(mean_lo), rows_of(mean_hi)
+    # s² = posterior variance + noise variance (variances add); sqrt rounding is inside ARG_REL.
+    s_lo, s_hi = np.sqrt(rows_of(var_lo) + noise), np.sqrt(rows_of(var_hi) + noise)
+    k = _reach_factor(float(truncation), n)
+    g0, g1 = _reach_ranges(index, m_lo - k * s_hi, m_hi + k * s_hi)
+
+    R = C * A
+    out_lo, out_hi = _outside_bounds(index, m_lo, m_hi, s_lo, s_hi)
+    unlisted_hi = _unlisted_bound(index, g0, g1, m_lo, m_hi, s_lo, s_hi)
+
+    lens = g1 - g0 + 1
+    pairs_per_row = np.prod(lens, axis=1) * index.max_count
+    bounds = _chunk_bounds(pairs_per_row, CHUNK_PAIRS)
+    pieces: list[tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]] = []
+    n_candidates = 0
+    n_dropped = 0
+    for r0, r1 in zip(bounds[:-1], bounds[1:]):  # loop over chunks of rows, not over cells
+        sl = slice(int(r0), int(r1))
+        piece, n_cand, n_drop = _rows_chunk(
+            index,
+            N,
+            g0[sl],
+            g1[sl],
+            m_lo[sl],
+            m_hi[sl],
+            s_lo[sl],
+            s_hi[sl],
+            out_lo[sl],
+            out_hi[sl],
+            unlisted_hi[sl],
+            float(truncation),
+        )
+        pieces.append(piece)
+        n_candidates += n_cand
+        n_dropped += n_drop
+        if progress is not None:
+            progress(int(r1), R)
+    if pieces:
+        counts = np.concatenate([p[0] for p in pieces])
+        col = np.concatenate([p[1] for p in pieces])
+        lo = np.concatenate([p[2] for p in pieces])
+        hi = np.concatenate([p[3] for p in pieces])
+        lump_hi = np.concatenate([p[4] for p in pieces])
+    else:
+        counts = np.zeros(0, dtype=np.int64)
+        col = np.zeros(0, dtype=np.int64)
+        lo = hi = lump_hi = np.zeros(0)
+    row_ptr = np.concatenate([[0], np.cumsum(counts)]).astype(np.int64)
+    boxes = np.stack([mean_lo, mean_hi, var_lo, var_hi], axis=-1)
+    return RowBlock(
+        cells=cell_ids,
+        n_actions=A,
+        n_cells=N,
+        row_ptr=row_ptr,
+        col=col,
+        lo=lo,
+        hi=hi,
+        lump_hi=lump_hi,
+        boxes=boxes,
+        noise_var=noise,
+        truncation=float(truncation),
+        n_candidates=n_candidates,
+        n_dropped=n_dropped,
+        seconds=time.perf_counter() - t0,
+    )
+
+
+def _chunk_bounds(weights: np.ndarray, budget: int) -> np.ndarray:
+    """Row boundaries such that each chunk's total weight is about ``budget`` (at least one row)."""
+    if weights.size == 0:
+        return np.zeros(1, dtype=np.int64)
+    cum = np.cumsum(weights)
+    cuts = np.searchsorted(cum, np.arange(budget, int(cum[-1]), budget), side="left") + 1
+    return np.unique(np.concatenate([[0], np.minimum(cuts, weights.size), [weights.size]])).astype(np.int64)
+
+
+def _reach_ranges(index: _GridIndex, r_lo: np.ndarray, r_hi: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Base-grid index range [g0, g1] per row and dimension that covers [r_lo, r_hi] ∩ X.
+
+    Only efficiency depends on this (everything outside the range is bounded soundly).
+    """
+    top = index.grid_shape - 1
+    with np.errstate(invalid="ignore", over="ignore"):
+        g0 = np.floor((r_lo - index.x_lo) / index.step)
+        g1 = np.floor((r_hi - index.x_lo) / index.step)
+    g0 = np.clip(np.nan_to_num(g0, nan=0.0), 0, top).astype(np.int64)
+    g1 = np.clip(np.nan_to_num(g1, nan=0.0), 0, top).astype(np.int64)
+    return g0, np.maximum(g0, g1)
+
+
+def _outside_bounds(
+    index: _GridIndex, m_lo: np.ndarray, m_hi: np.ndarray, s_lo: np.ndarray, s_hi: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
+    """[1 − max T(X|x), 1 − min T(X|x)] per row, from the per-dimension masses outside X_d."""
+    o_lo, o_hi = outside_terms(index.x_lo, index.x_hi, m_lo, m_hi, s_lo, s_hi)
+    return complement_product_bounds(o_lo, o_hi, axis=1)
+
+
+def _unlisted_bound(
+    index: _GridIndex,
+    g0: np.ndarray,
+    g1: np.ndarray,
+    m_lo: np.ndarray,
+    m_hi: np.ndarray,
+    s_lo: np.ndarray,
+    s_hi: np.ndarray,
+) -> np.ndarray:
+    """Sound upper bound on the total mass of the cells outside each row's grid index box.
+
+    A cell outside the box lies, in some dimension d, in a grid interval < g0_d (so inside
+    [X_lo_d, left_edge(g0_d − 1)]) or > g1_d (inside [right_edge(g1_d + 1), X_hi_d]); by the union bound
+    the total is at most the sum of the 1-D upper bounds of those (at most 2n) intervals.
+    """
+    R, n = g0.shape
+    total = np.zeros(R)
+    for d in range(n):  # loop over dimensions only
+        for side in (0, 1):
+            if side == 0:
+                has = g0[:, d] > 0
+                a = np.full(R, index.x_lo[d])
+                b = index.left_edge[d][np.maximum(g0[:, d] - 1, 0)]
+            else:
+                has = g1[:, d] < index.grid_shape[d] - 1
+                a = index.right_edge[d][np.minimum(g1[:, d] + 1, index.grid_shape[d] - 1)]
+                b = np.full(R, index.x_hi[d])
+            has &= b > a
+            if not has.any():
+                continue
+            _, hi = _interval_bounds_from_sigma(
+                a[has], b[has], m_lo[has, d], m_hi[has, d], s_lo[has, d], s_hi[has, d]
+            )
+            total[has] += hi
+    return np.where(total > 0, np.minimum(total * (1.0 + EPS * (2 * n + 2)) + TINY, 1.0), 0.0)
+
+
+def _rows_chunk(
+    index: _GridIndex,
+    N: int,
+    g0: np.ndarray,
+    g1: np.ndarray,
+    m_lo: np.ndarray,
+    m_hi: np.ndarray,
+    s_lo: np.ndarray,
+    s_hi: np.ndarray,
+    out_lo: np.ndarray,
+    out_hi: np.ndarray,
+    unlisted_hi: np.ndarray,
+    truncation: float,
+) -> tuple[tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray], int, int]:
+    Rc, n = g0.shape
+    # 1-D mass tables: for row r and dimension d, the bounds on every distinct cell interval of the
+    # grid intervals g0..g1 (padded to the chunk's widest range; padding entries are never gathered).
+    i0 = np.stack([index.start[d][g0[:, d]] for d in range(n)], axis=1)
+    i1 = np.stack([index.start[d][g1[:, d] + 1] for d in range(n)], axis=1)
+    width = (i1 - i0).max(axis=0)
+    t_lo: list[np.ndarray] = []
+    t_hi: list[np.ndarray] = []
+    for d in range(n):  # loop over dimensions only
+        j = np.minimum(i0[:, d, None] + np.arange(width[d]), index.u_lo[d].shape[0] - 1)
+        lo_d, hi_d = _interval_bounds_from_sigma(
+            index.u_lo[d][j],
+            index.u_hi[d][j],
+            m_lo[:, d, None],
+            m_hi[:, d, None],
+            s_lo[:, d, None],
+            s_hi[:, d, None],
+        )
+        t_lo.append(lo_d.reshape(-1))
+        t_hi.append(hi_d.reshape(-1))
+
+    if index.plain:
+        rk, ck, hk, lk, dropped_sum, dropped_cnt, n_candidates = _candidates_dense(
+            index, g0, g1, i1 - i0, width, t_lo, t_hi, truncation
+        )
+    else:
+        rk, ck, hk, lk, dropped_sum, dropped_cnt, n_candidates = _candidates_gather(
+            index, N, g0, g1, i0, width, t_lo, t_hi, truncation
+        )
+    n_dropped = int(dropped_cnt.sum())
+
+    # the lump: everything dropped or not enumerated
+    kept_cnt = np.bincount(rk, minlength=Rc)
+    lump_up = (dropped_sum * (1.0 + EPS * (dropped_cnt + 2)) + unlisted_hi) * (1.0 + 2.0 * EPS)
+    need_lump = (dropped_cnt > 0) | (unlisted_hi > 0)
+    lump_hi = np.where(need_lump, np.minimum(np.maximum(lump_up, LUMP_EPSILON), 1.0), 0.0)
+
+    # room for δ: 1 − Σ kept lower (outside included), the sum rounded up
+    lo_sum = np.bincount(rk, weights=lk, minlength=Rc) + out_lo
+    need = np.where(need_lump, LUMP_EPSILON, 0.0)
+    room = _room(lo_sum, kept_cnt)
+    bad = room < need
+    if bad.any():
+        lk, out_lo = _make_room(rk, lk, out_lo, kept_cnt, bad, need - room + need)
+        lo_sum = np.bincount(rk, weights=lk, minlength=Rc) + out_lo
+        room = _room(lo_sum, kept_cnt)
+        if np.any(room < need):
+            r = int(np.argmax(room < need))
+            raise ImdpError(f"internal error: row {r} of a chunk cannot fit its lower bounds (please report)")
+    delta = np.minimum(need, room)
+
+    # assemble rows: kept cells (ascending), outside (N), truncated (N + 1)
+    counts = kept_cnt + 1 + need_lump
+    ptr = np.concatenate([[0], np.cumsum(counts)]).astype(np.int64)
+    E = int(ptr[-1])
+    col = np.empty(E, dtype=np.int64)
+    lo = np.empty(E)
+    hi_out = np.empty(E)
+    first_kept = np.concatenate([[0], np.cumsum(kept_cnt)[:-1]])
+    pos = ptr[rk] + (np.arange(rk.size) - first_kept[rk])
+    col[pos], lo[pos], hi_out[pos] = ck, lk, hk
+    p_out = ptr[:-1] + kept_cnt
+    col[p_out], lo[p_out], hi_out[p_out] = N, out_lo, out_hi
+    lr = np.flatnonzero(need_lump)
+    p_lump = p_out[lr] + 1
+    col[p_lump], lo[p_lump], hi_out[p_lump] = N + 1, delta[lr], lump_hi[lr]
+    return (counts, col, lo, hi_out, lump_hi), n_candidates, n_dropped
+
+
+Candidates = tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray, int]
+
+
+def _candidates_dense(
+    index: _GridIndex,
+    g0: np.ndarray,
+    g1: np.ndarray,
+    lens: np.ndarray,
+    width: np.ndarray,
+    t_lo: list[np.ndarray],
+    t_hi: list[np.ndarray],
+    truncation: float,
+) -> Candidates:
+    """Plain grid: the successor bounds of a row are an outer product of its 1-D tables.
+
+    hi[r, j_1, …, j_n] = Π_d t_hi[d][r, j_d] over the (padded) index box; padding has upper bound 0 and
+    is neither kept nor counted. Kept entries come out of np.nonzero in C order: rows ascending and,
+    within a row, grid cells ascending (the flat grid index grows with the last dimension fastest).
+    """
+    Rc, n = g0.shape
+    hi = np.ones((Rc,) + tuple(int(w) for w in width))
+    for d in range(n):
+        td = t_hi[d].reshape(Rc, int(width[d])).copy()
+        td[np.arange(int(width[d]))[None, :] >= lens[:, d, None]] = 0.0  # padding
+        shape = [Rc] + [1] * n
+        shape[d + 1] = int(width[d])
+        hi *= td.reshape(shape)
+    hi *= 1.0 + REL_SPECIAL  # Π of upper bounds, rounded up (the + TINY pad is added to kept ones)
+    keep = (hi >= truncation) & (hi > 0)
+    dropped = np.where(keep, 0.0, hi).reshape(Rc, -1)
+    dropped_sum = dropped.sum(axis=1) + TINY * (
+        np.prod(lens, axis=1) - np.count_nonzero(keep.reshape(Rc, -1), axis=1)
+    )
+    n_valid = np.prod(lens, axis=1)
+    idx = np.nonzero(keep)
+    del keep, dropped
+    rk = idx[0].astype(np.int64)
+    hk = np.minimum(hi[idx] + TINY, 1.0)
+    del hi
+    lo = np.ones(rk.size)
+    gm = []
+    for d in range(n):
+        jd = idx[d + 1]
+        lo *= t_lo[d].reshape(Rc, int(width[d]))[rk, jd]
+        gm.append(g0[rk, d] + jd)
+    lk = np.clip(lo * (1.0 - REL_SPECIAL), TINY, 1.0)  # Π of lower bounds, rounded down
+    ck = np.asarray(np.ravel_multi_index(tuple(gm), tuple(index.grid_shape)), dtype=np.int64)
+    dropped_cnt = n_valid - np.bincount(rk, minlength=Rc)
+    return rk, ck, hk, lk, dropped_sum, dropped_cnt, int(n_valid.sum())
+
+
+def _candidates_gather(
+    index: _GridIndex,
+    N: int,
+    g0: np.ndarray,
+    g1: np.ndarray,
+    i0: np.ndarray,
+    width: np.ndarray,
+    t_lo: list[np.ndarray],
+    t_hi: list[np.ndarray],
+    truncation: float,
+) -> Candidates:
+    """Any partition: enumerate (row, grid cell) pairs of the index box, expand each grid cell to the
+    partition's cells inside it, and gather each cell's 1-D factors from the tables."""
+    Rc, n = g0.shape
+    # enumerate (row, grid cell) pairs in C order of the grid index box (last dimension fastest)
+    lens = g1 - g0 + 1
+    n_gc = np.prod(lens, axis=1)
+    rr = np.repeat(np.arange(Rc, dtype=np.int64), n_gc)
+    t = np.arange(rr.size, dtype=np.int64) - np.repeat(np.cumsum(n_gc) - n_gc, n_gc)
+    gm = np.empty((rr.size, n), dtype=np.int64)
+    for d in range(n - 1, -1, -1):
+        ld = lens[rr, d]
+        gm[:, d] = g0[rr, d] + t % ld
+        t //= ld
+    flat = np.asarray(np.ravel_multi_index(tuple(gm.T), tuple(index.grid_shape)), dtype=np.int64)
+    del gm, t
+    if index.plain:
+        cell = flat
+    else:  # expand each grid cell to the partition cells inside it
+        cnt = index.grid_count[flat]
+        rr = np.repeat(rr, cnt)
+        first = np.repeat(index.grid_start[flat], cnt)
+        within = np.arange(rr.size, dtype=np.int64) - np.repeat(np.cumsum(cnt) - cnt, cnt)
+        cell = index.order[first + within]
+    del flat
+
+    # upper bounds first; lower bounds only for the kept successors
+    hi_f = np.empty((n, rr.size))
+    for d in range(n):
+        hi_f[d] = t_hi[d][rr * width[d] + (index.iv[cell, d] - i0[rr, d])]
+    hi = np.minimum(np.prod(hi_f, axis=0) * (1.0 + REL_SPECIAL) + TINY, 1.0)  # Π of upper bounds, rounded up
+    del hi_f
+    keep = hi >= truncation
+    dropped_sum = np.bincount(rr[~keep], weights=hi[~keep], minlength=Rc)
+    dropped_cnt = np.bincount(rr[~keep], minlength=Rc)
+    rk, ck, hk = rr[keep], cell[keep], hi[keep]
+    lo_f = np.empty((n, rk.size))
+    for d in range(n):
+        lo_f[d] = t_lo[d][rk * width[d] + (index.iv[ck, d] - i0[rk, d])]
+    lk = np.clip(np.prod(lo_f, axis=0) * (1.0 - REL_SPECIAL), TINY, 1.0)  # Π of lower bounds, rounded down
+    del lo_f
+    if not index.plain:  # columns ascending within each row
+        o = np.argsort(rk * N + ck, kind="stable")
+        rk, ck, hk, lk = rk[o], ck[o], hk[o], lk[o]
+    return rk, ck, hk, lk, dropped_sum, dropped_cnt, int(rr.size)
+
+
+def _room(lo_sum: np.ndarray, kept_cnt: np.ndarray) -> np.ndarray:
+    """A lower bound on 1 − (exact Σ of the stored lower bounds) (the float sum has error ≤ k·EPS·sum)."""
+    s_up = lo_sum * (1.0 + EPS * (kept_cnt + 4))
+    return (1.0 - s_up) * (1.0 - 2.0 * EPS)
+
+
+def _make_room(
+    rk: np.ndarray,
+    lk: np.ndarray,
+    out_lo: np.ndarray,
+    kept_cnt: np.ndarray,
+    bad: np.ndarray,
+    amount: np.ndarray,
+) -> tuple[np.ndarray, np.ndarray]:
+    """Lower the largest lower bound of each ``bad`` row by at least ``amount`` (sound: looser)."""
+    lk = lk.copy()
+    out_lo = out_lo.copy()
+    Rc = out_lo.shape[0]
+    best = np.full(Rc, -1.0)
+    np.maximum.at(best, rk, lk)
+    use_out = out_lo >= best
+    for_rows = bad & use_out
+    out_lo[for_rows] = np.maximum(out_lo[for_rows] * (1.0 - 8.0 * EPS) - amount[for_rows], TINY)
+    rows_k = bad & ~use_out
+    if rows_k.any():
+        is_best = rows_k[rk] & (lk == best[rk])
+        # the first entry of each such row that attains the maximum
+        idx = np.flatnonzero(is_best)
+        _, first = np.unique(rk[idx], return_index=True)
+        e = idx[first]
+        lk[e] = np.maximum(lk[e] * (1.0 - 8.0 * EPS) - amount[rk[e]], TINY)
+    return lk, out_lo
+
+
+# ---------------------------------------------------------------------------------------------------
+# Assembling the IMDP, merging and rebuilding blocks
+
+
+def merge_blocks(blocks: Sequence[RowBlock]) -> RowBlock:
+    """One block from blocks over disjoint cell sets of the same partition (rows sorted by cell)."""
+    if not blocks:
+        raise ImdpError("merge_blocks needs at least one block")
+    A, N = blocks[0].n_actions, blocks[0].n_cells
+    for b in blocks:
+        if b.n_actions != A or b.n_cells != N:
+            raise ImdpError("blocks to merge must come from the same partition and action set")
+    cells = np.concatenate([b.cells for b in blocks])
+    order = np.argsort(cells, kind="stable")
+    if np.any(np.diff(cells[order]) == 0):
+        raise ImdpError("blocks to merge overlap (a cell has rows in two blocks)")
+    # rows of block-cell order → sorted order, moving whole rows
+    counts = np.concatenate([np.diff(b.row_ptr) for b in blocks])
+    starts = np.concatenate([b.row_ptr[:-1] + off for b, off in zip(blocks, _offsets(blocks))])
+    row_order = (order[:, None] * A + np.arange(A)).reshape(-1)
+    cnt = counts[row_order]
+    src = np.repeat(starts[row_order], cnt) + (
+        np.arange(int(cnt.sum())) - np.repeat(np.cumsum(cnt) - cnt, cnt)
+    )
+    col = np.concatenate([b.col for b in blocks])[src]
+    lo = np.concatenate([b.lo for b in blocks])[src]
+    hi = np.concatenate([b.hi for b in blocks])[src]
+    return RowBlock(
+        cells=cells[order],
+        n_actions=A,
+        n_cells=N,
+        row_ptr=np.concatenate([[0], np.cumsum(cnt)]).astype(np.int64),
+        col=col,
+        lo=lo,
+        hi=hi,
+        lump_hi=np.concatenate([b.lump_hi for b in blocks])[row_order],
+        boxes=np.concatenate([b.boxes for b in blocks], axis=1)[:, order],
+        noise_var=blocks[0].noise_var,
+        truncation=max(b.truncation for b in blocks),
+        n_candidates=sum(b.n_candidates for b in blocks),
+        n_dropped=sum(b.n_dropped for b in blocks),
+        seconds=sum(b.seconds for b in blocks),
+    )
+
+
+def _offsets(blocks: Sequence[RowBlock]) -> list[int]:
+    out, acc = [], 0
+    for b in blocks:
+        out.append(acc)
+        acc += b.n_transitions
+    return out
+
+
+def rebuild_after_split(
+    old: RowBlock,
+    partition: Partition,
+    parent: np.ndarray,
+    mean_lo: np.ndarray,
+    mean_hi: np.ndarray,
+    var_lo: np.ndarray,
+    var_hi: np.ndarray,
+    noise_var: np.ndarray,
+    truncation: float = 1e-9,
+    progress: Progress | None = None,
+) -> RowBlock:
+    """Rows of a refined partition, reusing the old rows where that is exact.
+
+    ``partition, parent = old_partition.split(...)``; mean_lo … var_hi are the boxes of the NEW
+    partition's cells, (n_actions, N_new, n). A row of an unsplit cell is reused (columns renumbered)
+    when its box, noise and truncation are unchanged and none of its kept successors was split; every
+    other row is recomputed.
+    """
+    parent = np.asarray(parent, dtype=np.int64).reshape(-1)
+    N_new, N_old, A = partition.n_cells, old.n_cells, old.n_actions
+    if parent.shape != (N_new,) or (parent.size and (parent.min() < 0 or parent.max() >= N_old)):
+        raise ImdpError(f"parent must map each of the {N_new} new cells to an old cell in 0..{N_old - 1}")
+    if old.cells.shape != (N_old,):
+        raise ImdpError(
+            "rebuild_after_split needs the old block of ALL cells (e.g. from build_rows(..., None))"
+        )
+    n_children = np.bincount(parent, minlength=N_old)
+    split_old = n_children != 1
+    new_of_old = np.full(N_old + 2, -1, dtype=np.int64)
+    unsplit_new = np.flatnonzero(~split_old[parent])
+    new_of_old[parent[unsplit_new]] = unsplit_new
+    new_of_old[N_old], new_of_old[N_old + 1] = N_new, N_new + 1
+    boxes_new = np.stack(
+        [np.asarray(t, dtype=np.float64) for t in (mean_lo, mean_hi, var_lo, var_hi)], axis=-1
+    )
+    if boxes_new.shape[:2] != (A, N_new):
+        raise ImdpError(f"mean/variance bounds must have shape ({A}, {N_new}, n) for the refined partition")
+    same_setup = (
+        np.array_equal(np.asarray(noise_var, dtype=np.float64).reshape(-1), old.noise_var)
+        and float(truncation) == old.truncation
+    )
+    # reusable rows: unsplit cell, same box, no kept successor split
+    row_of_entry = np.repeat(np.arange(old.n_rows), np.diff(old.row_ptr))
+    touches = np.zeros(old.n_rows, dtype=bool)
+    hit = old.col < N_old
+    hit[hit] = split_old[old.col[hit]]
+    touches[row_of_entry[hit]] = True
+    reuse_row = np.zeros((N_new, A), dtype=bool)
+    if same_setup and unsplit_new.size:
+        po = parent[unsplit_new]
+        same_box = np.all(old.boxes[:, po] == boxes_new[:, unsplit_new], axis=(2, 3)).T  # (cells, A)
+        reuse_row[unsplit_new] = same_box & ~touches.reshape(N_old, A)[po]
+    reuse_cell = reuse_row.all(axis=1)  # reuse whole cells (all actions) to keep blocks cell-aligned
+    recompute = np.flatnonzero(~reuse_cell)
+    keep_new = np.flatnonzero(reuse_cell)
+    blocks: list[RowBlock] = []
+    if keep_new.size:
+        old_rows = (parent[keep_new][:, None] * A + np.arange(A)).reshape(-1)
+        cnt = np.diff(old.row_ptr)[old_rows]
+        src = np.repeat(old.row_ptr[old_rows], cnt) + (
+            np.arange(int(cnt.sum())) - np.repeat(np.cumsum(cnt) - cnt, cnt)
+        )
+        col = new_of_old[old.col[src]]
+        lo, hi = old.lo[src], old.hi[src]
+        ptr = np.concatenate([[0], np.cumsum(cnt)]).astype(np.int64)
+        # renumbering may reorder columns: restore ascending order within rows
+        rows_e = np.repeat(np.arange(cnt.size), cnt)
+        o = np.lexsort((col, rows_e))
+        blocks.append(
+            RowBlock(
+                cells=keep_new,
+                n_actions=A,
+                n_cells=N_new,
+                row_ptr=ptr,
+                col=col[o],
+                lo=lo[o],
+                hi=hi[o],
+                lump_hi=old.lump_hi[old_rows],
+                boxes=boxes_new[:, keep_new],
+                noise_var=old.noise_var,
+                truncation=old.truncation,
+                n_candidates=0,
+                n_dropped=0,
+                seconds=0.0,
+            )
+        )
+    if recompute.size:
+        sub = boxes_new[:, recompute]  # (A, C, n, 4)
+        blocks.append(
+            build_rows(
+                partition,
+                recompute,
+                sub[..., 0],
+                sub[..., 1],
+                sub[..., 2],
+                sub[..., 3],
+                noise_var,
+                truncation,
+                progress,
+            )
+        )
+    return merge_blocks(blocks)
+
+
+def assemble_imdp(
+    partition: Partition, block: RowBlock, action_names: Sequence[str], check: bool = True
+) -> IMDP:
+    """The IMDP of a block holding the rows of every cell; adds the absorbing special states."""
+    N, A = partition.n_cells, block.n_actions
+    if block.n_cells != N or not np.array_equal(block.cells, np.arange(N)):
+        raise ImdpError(
+            "assemble_imdp needs the rows of every cell of this partition (merge the blocks first)"
+        )
+    if len(action_names) != A:
+        raise ImdpError(f"{len(action_names)} action names given for {A} actions")
+    S = N + 2
+    row_group = np.concatenate([np.arange(N + 1) * A, [N * A + 1, N * A + 2]]).astype(np.int64)
+    row_action = np.concatenate([np.tile(np.arange(A), N), [SINK_ACTION, SINK_ACTION]]).astype(np.int64)
+    E = block.n_transitions
+    row_ptr = np.concatenate([block.row_ptr, [E + 1, E + 2]]).astype(np.int64)
+    col = np.concatenate([block.col, [N, N + 1]])
+    lo = np.concatenate([block.lo, [1.0, 1.0]])
+    hi = np.concatenate([block.hi, [1.0, 1.0]])
+    labels = tuple(
+        np.flatnonzero(partition.label == p).astype(np.int64) for p in range(len(partition.propositions))
+    )
+    return IMDP(
+        n_states=S,
+        action_names=tuple(action_names),
+        row_group=row_group,
+        row_action=row_action,
+        row_ptr=row_ptr,
+        col=col,
+        lo=lo,
+        hi=hi,
+        propositions=tuple(partition.propositions),
+        labels=labels,
+        n_cells=N,
+        special_states={OUTSIDE: N, TRUNCATED: N + 1},
+        cell_lower=partition.lower,
+        cell_upper=partition.upper,
+        check=check,
+    )
+
+
+@dataclass(frozen=True)
+class Abstraction:
+    """The IMDP with the rows it came from (for a later :func:`rebuild_after_split`) and a report."""
+
+    imdp: IMDP
+    rows: RowBlock = field(repr=False)
+    report: AbstractionReport
+
+
+def build_abstraction(
+    partition: Partition,
+    mean_lo: np.ndarray,
+    mean_hi: np.ndarray,
+    var_lo: np.ndarray,
+    var_hi: np.ndarray,
+    noise_var: np.ndarray,
+    action_names: Sequence[str],
+    truncation: float = 1e-9,
+    progress: Progress | None = None,
+) -> Abstraction:
+    t0 = time.perf_counter()
+    block = build_rows(partition, None, mean_lo, mean_hi, var_lo, var_hi, noise_var, truncation, progress)
+    imdp = assemble_imdp(partition, block, action_names)
+    report = AbstractionReport.of(block, imdp.n_states)
+    report = AbstractionReport(**{**report.__dict__, "seconds": time.perf_counter() - t0})
+    return Abstraction(imdp=imdp, rows=block, report=report)
+
+
+def build_imdp(
+    partition: Partition,
+    mean_lo: np.ndarray,
+    mean_hi: np.ndarray,
+    var_lo: np.ndarray,
+    var_hi: np.ndarray,
+    noise_var: np.ndarray,
+    action_names: Sequence[str],
+    truncation: float = 1e-9,
+    progress: Progress | None = None,
+) -> IMDP:
+    """The IMDP abstraction of the learned model over ``partition`` (see the module docstring).
+
+    mean_lo … var_hi: (n_actions, n_cells, n) bounds of the posterior mean and posterior variance of
+    f(x, a) over each cell; noise_var (n,) the noise variances. Use :func:`build_abstraction` to get the
+    rows and an :class:`AbstractionReport` (transitions, time) too.
+    """
+    return build_abstraction(
+        partition, mean_lo, mean_hi, var_lo, var_hi, noise_var, action_names, truncation, progress
+    ).imdp

@@ -1,0 +1,393 @@
+"""Sound linear relaxation of a ReLU network over boxes: batched backward CROWN in float64.
+
+For g = L_K ∘ relu ∘ L_{K-1} ∘ ... ∘ relu ∘ L_1 with affine L_k(a) = W_k a + b_k and a box
+B = [lower, upper] of inputs, CROWN (Zhang et al., 2018) finds per box matrices and offsets with
+
+    A_lo x + b_lo  <=  g(x)  <=  A_hi x + b_hi      for every x in B.
+
+Each ReLU a = relu(z) with pre-activation bounds z in [l, u] is enclosed by two lines:
+
+    inactive (u <= 0):   a = 0
+    active   (l >= 0):   a = z
+    unstable (l < 0 < u): s_lo z <= a <= s_up (z - l),   s_up = u / (u - l),  s_lo in [0, 1]
+
+(the upper line is the chord of relu over [l, u]; any lower slope in [0, 1] is valid). An upper bound of
+Λ z_k (Λ a row vector) is found backwards: Λ z_k = Λ W_k a_{k-1} + Λ b_k; with M = Λ W_k, positive entries
+of M take the upper line of a_{k-1}, negative entries the lower line, giving a linear function of z_{k-1},
+and so on down to x. Pre-activation bounds [l_k, u_k] of the hidden layers are found the same way (each
+hidden layer is itself the output of a shorter network), intersected with interval arithmetic (IBP).
+
+Boxes are a batch axis (chunked to bound memory). Everything is float64; the exact-arithmetic bounds are
+then widened by a margin that covers float64 rounding (soundness.md §3): with mag_k the magnitude bound
+mag_0 = max(|lower|, |upper|), mag_k = |W_k| mag_{k-1} + |b_k|, every rounding error in evaluating g or the
+bounds is far below 1e-10 * (1 + mag_K) for any realistic depth and width (it is ~ depth * width * 2^-53).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+from torch import nn
+
+from dkl2prism.errors import ConfigError, DataError, ToolError
+
+# Relative float margin (see module docstring) and the bound on elements of the largest intermediate array
+# per chunk (2**24 float64 = 128 MiB).
+_MARGIN_REL = 1e-10
+_CHUNK_ELEMENTS = 2**24
+
+RELU_LOWER_SLOPES = ("adaptive", "parallel")
+
+
+@dataclass(frozen=True)
+class LinearRelaxation:
+    """Linear bounds of a network g on N input boxes.
+
+    For box i and every x with lower[i] <= x <= upper[i]:
+        A_lo[i] @ x + b_lo[i] <= g(x) <= A_hi[i] @ x + b_hi[i]   and   out_lo[i] <= g(x) <= out_hi[i].
+    """
+
+    lower: np.ndarray  # (N, d_in) the input boxes these bounds hold on
+    upper: np.ndarray  # (N, d_in)
+    A_lo: np.ndarray  # (N, d_out, d_in)
+    b_lo: np.ndarray  # (N, d_out)
+    A_hi: np.ndarray  # (N, d_out, d_in)
+    b_hi: np.ndarray  # (N, d_out)
+    out_lo: np.ndarray  # (N, d_out)
+    out_hi: np.ndarray  # (N, d_out)
+
+    @property
+    def n_boxes(self) -> int:
+        return int(self.lower.shape[0])
+
+    @property
+    def d_out(self) -> int:
+        return int(self.b_lo.shape[1])
+
+    def on_boxes(self, parent: np.ndarray, lower: np.ndarray, upper: np.ndarray) -> LinearRelaxation:
+        """The bounds of box ``parent[c]`` restricted to child box c, without re-running CROWN.
+
+        A parent's linear bounds hold on every sub-box, so only the output box is recomputed (by
+        concretising the parent's lines over the child, intersected with the parent's output box).
+        """
+        parent = np.asarray(parent)
+        if parent.ndim != 1 or not np.issubdtype(parent.dtype, np.integer):
+            raise DataError("on_boxes: 'parent' must be a 1-D integer array of parent box indices")
+        if parent.size and (parent.min() < 0 or parent.max() >= self.n_boxes):
+            raise DataError(f"on_boxes: parent indices must lie in 0..{self.n_boxes - 1}")
+        lo, hi = _check_boxes(lower, upper, self.lower.shape[1], "on_boxes")
+        if lo.shape[0] != parent.shape[0]:
+            raise DataError(
+                f"on_boxes: got {lo.shape[0]} child boxes but {parent.shape[0]} parent indices; give one parent per child"
+            )
+        inside = np.all((lo >= self.lower[parent]) & (hi <= self.upper[parent]), axis=1)
+        if not np.all(inside):
+            bad = int(np.flatnonzero(~inside)[0])
+            raise DataError(
+                f"on_boxes: child box {bad} is not inside its parent box {int(parent[bad])}; the parent's linear "
+                "bounds only hold inside the parent"
+            )
+        A_lo, b_lo, A_hi, b_hi = self.A_lo[parent], self.b_lo[parent], self.A_hi[parent], self.b_hi[parent]
+        c_lo, c_hi = concretize(A_lo, b_lo, A_hi, b_hi, lo, hi)
+        # Concretisation rounds like any float computation; widen it by the same relative margin.
+        slack = _MARGIN_REL * (1.0 + np.abs(c_lo) + np.abs(c_hi))
+        out_lo = np.maximum(c_lo - slack, self.out_lo[parent])
+        out_hi = np.minimum(c_hi + slack, self.out_hi[parent])
+        return LinearRelaxation(lo, hi, A_lo, b_lo, A_hi, b_hi, out_lo, out_hi)
+
+
+def concretize(
+    A_lo: np.ndarray, b_lo: np.ndarray, A_hi: np.ndarray, b_hi: np.ndarray, lower: np.ndarray, upper: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
+    """Exact range of the lower line's minimum and the upper line's maximum over each box:
+    min_x A x + b = A c - |A| r + b and max_x A x + b = A c + |A| r + b (c centre, r half-width)."""
+    c = 0.5 * (lower + upper)
+    r = 0.5 * (upper - lower)
+    lo = np.einsum("noi,ni->no", A_lo, c) - np.einsum("noi,ni->no", np.abs(A_lo), r) + b_lo
+    hi = np.einsum("noi,ni->no", A_hi, c) + np.einsum("noi,ni->no", np.abs(A_hi), r) + b_hi
+    return lo, hi
+
+
+def affine_chain(net: nn.Module) -> list[tuple[torch.Tensor, torch.Tensor]]:
+    """The network as float64 affine maps [(W_1, b_1), ..., (W_K, b_K)] with a ReLU between consecutive ones.
+
+    Consecutive Linear layers are composed, Identity layers skipped, a repeated ReLU dropped (relu is
+    idempotent); a leading or trailing ReLU gets an identity affine map on its other side.
+    """
+    if not isinstance(net, nn.Sequential):
+        raise ConfigError(f"the network must be an nn.Sequential of Linear and ReLU layers, got {type(net).__name__}")
+    maps: list[tuple[torch.Tensor, torch.Tensor]] = []
+    pending: tuple[torch.Tensor, torch.Tensor] | None = None  # affine map since the last ReLU
+    relu_open = False  # a ReLU is waiting for the next affine map
+    for layer in net:
+        if isinstance(layer, nn.Linear):
+            W = layer.weight.detach().to(torch.float64).clone()
+            b = (
+                layer.bias.detach().to(torch.float64).clone()
+                if layer.bias is not None
+                else torch.zeros(W.shape[0], dtype=torch.float64)
+            )
+            if pending is None:
+                pending = (W, b)
+            else:  # compose W (W_p a + b_p) + b
+                pending = (W @ pending[0], W @ pending[1] + b)
+            relu_open = False
+        elif isinstance(layer, nn.ReLU):
+            if relu_open:
+                continue
+            if pending is None:
+                if maps:  # ReLU right after a ReLU was handled above; here: leading ReLU
+                    continue
+                d = _first_in_features(net)
+                pending = (torch.eye(d, dtype=torch.float64), torch.zeros(d, dtype=torch.float64))
+            maps.append(pending)
+            pending = None
+            relu_open = True
+        elif isinstance(layer, nn.Identity):
+            continue
+        else:
+            raise ConfigError(
+                f"the network may only contain Linear, ReLU and Identity layers, got {type(layer).__name__}; "
+                "fold normalisations into the Linear layers"
+            )
+    if pending is None:
+        if not maps:
+            raise ConfigError("the network has no Linear layer")
+        d = maps[-1][0].shape[0]
+        pending = (torch.eye(d, dtype=torch.float64), torch.zeros(d, dtype=torch.float64))
+    maps.append(pending)
+    for k in range(1, len(maps)):
+        if maps[k][0].shape[1] != maps[k - 1][0].shape[0]:
+            raise ConfigError("the network's Linear layers have mismatched sizes")
+    return maps
+
+
+def _first_in_features(net: nn.Sequential) -> int:
+    for layer in net:
+        if isinstance(layer, nn.Linear):
+            return int(layer.in_features)
+    raise ConfigError("the network has no Linear layer")
+
+
+def _check_boxes(lower: object, upper: object, d_in: int, where: str) -> tuple[np.ndarray, np.ndarray]:
+    lo = _as_array(lower)
+    hi = _as_array(upper)
+    if lo.ndim != 2 or lo.shape != hi.shape or lo.shape[1] != d_in:
+        raise DataError(
+            f"{where}: lower and upper must both have shape (N, {d_in}); got {lo.shape} and {hi.shape}"
+        )
+    if not (np.all(np.isfinite(lo)) and np.all(np.isfinite(hi))):
+        raise DataError(f"{where}: box bounds must be finite numbers")
+    if np.any(lo > hi):
+        bad = int(np.flatnonzero(np.any(lo > hi, axis=1))[0])
+        raise DataError(f"{where}: box {bad} has lower > upper ({lo[bad]} > {hi[bad]}); swap or fix the bounds")
+    return lo, hi
+
+
+def _as_array(x: object) -> np.ndarray:
+    if isinstance(x, torch.Tensor):
+        return x.detach().cpu().to(torch.float64).numpy()
+    return np.asarray(x, dtype=np.float64)
+
+
+def _relu_lines(
+    l: torch.Tensor, u: torch.Tensor, lower_slope: str
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """(s_up, t_up, s_lo) with s_lo z <= relu(z) <= s_up z + t_up for z in [l, u], per neuron."""
+    active = l >= 0
+    unstable = (l < 0) & (u > 0)
+    width = torch.where(unstable, u - l, torch.ones_like(u))
+    chord = torch.where(unstable, u / width, torch.zeros_like(u))
+    s_up = torch.where(active, torch.ones_like(u), chord)
+    t_up = torch.where(unstable, -l * chord, torch.zeros_like(u))
+    if lower_slope == "adaptive":  # the lower line closer to relu on the larger part of [l, u]
+        s_lo_unstable = (u >= -l).to(u.dtype)
+    else:  # parallel to the upper line
+        s_lo_unstable = chord
+    s_lo = torch.where(active, torch.ones_like(u), torch.where(unstable, s_lo_unstable, torch.zeros_like(u)))
+    return s_up, t_up, s_lo
+
+
+def _backward_upper(
+    lam: torch.Tensor,
+    k: int,
+    maps: list[tuple[torch.Tensor, torch.Tensor]],
+    lines: list[tuple[torch.Tensor, torch.Tensor, torch.Tensor]],
+    batch: int,
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """Upper linear bound (A (B, r, n), c (B, r)) of lam @ z_k over x, where z_k is the output of map k
+    (0-based) and lam (r, h_k) is shared by all B boxes.  lines[i] relaxes relu(z_i) for i < k."""
+    W, b = maps[k]
+    M = lam @ W  # (r, h_{k-1}) shared, or later (B, r, h)
+    bias = (lam @ b).expand(batch, -1).clone()  # (B, r)
+    if k == 0:
+        return M.expand(batch, -1, -1).clone(), bias
+    shared = True
+    for i in range(k - 1, -1, -1):
+        s_up, t_up, s_lo = lines[i]  # (B, h_i)
+        Wi, bi = maps[i]
+        Mp = M.clamp(min=0)
+        Mn = M.clamp(max=0)
+        if shared:
+            # relu(z_i) <= s_up z_i + t_up for positive coefficients, >= s_lo z_i for negative ones.
+            bias = bias + (t_up @ Mp.T)  # (B, r)
+            if i == 0:
+                # Λ' W_1 = M⁺ diag(s_up) W_1 + M⁻ diag(s_lo) W_1 as two shared GEMMs, never forming (B, r, h).
+                A = _shared_times_batched(Mp, s_up[:, :, None] * Wi) + _shared_times_batched(Mn, s_lo[:, :, None] * Wi)
+                bias = bias + (s_up * bi) @ Mp.T + (s_lo * bi) @ Mn.T
+                return A, bias
+            lam_b = Mp[None] * s_up[:, None, :] + Mn[None] * s_lo[:, None, :]  # (B, r, h_i)
+            shared = False
+        else:
+            bias = bias + torch.einsum("brh,bh->br", Mp, t_up)
+            lam_b = Mp * s_up[:, None, :] + Mn * s_lo[:, None, :]
+        bias = bias + lam_b @ bi
+        M = lam_b @ Wi  # (B, r, h_{i-1})
+    return M, bias
+
+
+def _shared_times_batched(M: torch.Tensor, X: torch.Tensor) -> torch.Tensor:
+    """M (r, h) @ X (B, h, n) -> (B, r, n) as one GEMM on a (h, B*n) matrix."""
+    B, h, n = X.shape
+    Y = M @ X.permute(1, 0, 2).reshape(h, B * n)
+    return Y.reshape(M.shape[0], B, n).permute(1, 0, 2)
+
+
+def _crown_chunk(
+    maps: list[tuple[torch.Tensor, torch.Tensor]], lo: torch.Tensor, hi: torch.Tensor, lower_slope: str
+) -> tuple[torch.Tensor, ...]:
+    B = lo.shape[0]
+    xc = 0.5 * (lo + hi)
+    xr = 0.5 * (hi - lo)
+
+    def conc_upper(A: torch.Tensor, c: torch.Tensor) -> torch.Tensor:
+        return torch.einsum("bri,bi->br", A, xc) + torch.einsum("bri,bi->br", A.abs(), xr) + c
+
+    lines: list[tuple[torch.Tensor, torch.Tensor, torch.Tensor]] = []
+    W1, b1 = maps[0]
+    # Layer 1 is affine in x: its interval bounds are exact.
+    l = xc @ W1.T + b1 - xr @ W1.abs().T
+    u = xc @ W1.T + b1 + xr @ W1.abs().T
+    for k in range(1, len(maps)):
+        lines.append(_relu_lines(l, u, lower_slope))
+        Wk, bk = maps[k]
+        eye = torch.eye(Wk.shape[0], dtype=torch.float64)
+        A_hi, c_hi = _backward_upper(eye, k, maps, lines, B)
+        A_nlo, c_nlo = _backward_upper(-eye, k, maps, lines, B)  # lower bound = -(upper bound of -z)
+        u_crown = conc_upper(A_hi, c_hi)
+        l_crown = -conc_upper(A_nlo, c_nlo)
+        # IBP from the previous layer's bounds; intersecting two sound enclosures is sound.
+        a_lo, a_hi = l.clamp(min=0), u.clamp(min=0)
+        ac, ar = 0.5 * (a_lo + a_hi), 0.5 * (a_hi - a_lo)
+        l_ibp = ac @ Wk.T + bk - ar @ Wk.abs().T
+        u_ibp = ac @ Wk.T + bk + ar @ Wk.abs().T
+        l = torch.maximum(l_crown, l_ibp)
+        u = torch.minimum(u_crown, u_ibp)
+        if k == len(maps) - 1:
+            return -A_nlo, -c_nlo, A_hi, c_hi, l, u
+    # single affine map: exact
+    A = W1.expand(B, -1, -1).clone()
+    c = b1.expand(B, -1).clone()
+    return A, c, A.clone(), c.clone(), l, u
+
+
+def relax_network(
+    net: nn.Module, lower: np.ndarray | torch.Tensor, upper: np.ndarray | torch.Tensor, lower_slope: str = "adaptive"
+) -> LinearRelaxation:
+    """CROWN linear bounds of ``net`` (an nn.Sequential of Linear/ReLU) over the boxes [lower[i], upper[i]].
+
+    ``lower_slope`` picks the lower line of unstable ReLUs: "adaptive" (slope 1 if u >= -l else 0, CROWN's
+    default) or "parallel" (the upper line's slope). Both are sound.
+    """
+    if lower_slope not in RELU_LOWER_SLOPES:
+        raise ConfigError(f"lower_slope must be one of {RELU_LOWER_SLOPES}, got {lower_slope!r}")
+    maps = affine_chain(net)
+    d_in = int(maps[0][0].shape[1])
+    lo_np, hi_np = _check_boxes(lower, upper, d_in, "relax_network")
+    N = lo_np.shape[0]
+    d_out = int(maps[-1][0].shape[0])
+    widest = max(int(W.shape[0]) for W, _ in maps) * max(max(int(W.shape[1]) for W, _ in maps), d_in)
+    chunk = max(1, _CHUNK_ELEMENTS // max(widest, 1))
+    parts: list[tuple[np.ndarray, ...]] = []
+    with torch.no_grad():
+        for s in range(0, N, chunk):
+            lo = torch.from_numpy(lo_np[s : s + chunk])
+            hi = torch.from_numpy(hi_np[s : s + chunk])
+            parts.append(tuple(t.numpy() for t in _crown_chunk(maps, lo, hi, lower_slope)))
+        mag = _magnitude(maps, lo_np, hi_np)
+    if N == 0:
+        empty3 = np.zeros((0, d_out, d_in))
+        empty2 = np.zeros((0, d_out))
+        return LinearRelaxation(lo_np, hi_np, empty3, empty2, empty3.copy(), empty2.copy(), empty2.copy(), empty2.copy())
+    A_lo, b_lo, A_hi, b_hi, o_lo, o_hi = (np.concatenate([p[i] for p in parts]) for i in range(6))
+    return _widened(lo_np, hi_np, A_lo, b_lo, A_hi, b_hi, o_lo, o_hi, mag)
+
+
+def _magnitude(maps: list[tuple[torch.Tensor, torch.Tensor]], lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
+    """mag_K (N, d_out): |W_K| (... (|W_1| max(|lo|, |hi|) + |b_1|) ...) + |b_K|, a bound on every |partial
+    sum| met when evaluating g on the box; float rounding errors scale with it."""
+    mag = np.maximum(np.abs(lo), np.abs(hi))
+    for W, b in maps:
+        mag = mag @ W.abs().numpy().T + b.abs().numpy()
+    return mag
+
+
+def _widened(
+    lo: np.ndarray,
+    hi: np.ndarray,
+    A_lo: np.ndarray,
+    b_lo: np.ndarray,
+    A_hi: np.ndarray,
+    b_hi: np.ndarray,
+    o_lo: np.ndarray,
+    o_hi: np.ndarray,
+    mag: np.ndarray,
+) -> LinearRelaxation:
+    margin = _MARGIN_REL * (1.0 + mag)
+    b_lo = b_lo - margin
+    b_hi = b_hi + margin
+    c_lo, c_hi = concretize(A_lo, b_lo, A_hi, b_hi, lo, hi)
+    out_lo = np.maximum(c_lo, o_lo - margin) - margin
+    out_hi = np.minimum(c_hi, o_hi + margin) + margin
+    return LinearRelaxation(lo, hi, A_lo, b_lo, A_hi, b_hi, out_lo, out_hi)
+
+
+def relax_network_autolirpa(
+    net: nn.Module, lower: np.ndarray | torch.Tensor, upper: np.ndarray | torch.Tensor
+) -> LinearRelaxation:
+    """The same bounds computed by auto_LiRPA's CROWN, if auto_LiRPA imports; else ToolError.
+
+    Only an adapter for cross-checking: the project's own :func:`relax_network` is the default.
+    """
+    try:
+        from auto_LiRPA import BoundedModule, BoundedTensor  # type: ignore[import-not-found]
+        from auto_LiRPA.perturbations import PerturbationLpNorm  # type: ignore[import-not-found]
+    except Exception as exc:  # any import failure means the tool is unusable here
+        raise ToolError(
+            f"auto_LiRPA is unavailable ({type(exc).__name__}: {exc}); use relax_network (the built-in CROWN)"
+        ) from exc
+    maps = affine_chain(net)
+    d_in = int(maps[0][0].shape[1])
+    lo_np, hi_np = _check_boxes(lower, upper, d_in, "relax_network_autolirpa")
+    import copy
+
+    net64 = copy.deepcopy(net).double().eval()
+    lo_t, hi_t = torch.from_numpy(lo_np), torch.from_numpy(hi_np)
+    try:
+        model = BoundedModule(net64, torch.zeros(1, d_in, dtype=torch.float64))
+        x = BoundedTensor(0.5 * (lo_t + hi_t), PerturbationLpNorm(norm=float("inf"), x_L=lo_t, x_U=hi_t))
+        out_name, in_name = model.output_name[0], model.input_name[0]
+        _, _, A_dict = model.compute_bounds(
+            x=(x,), method="CROWN", return_A=True, needed_A_dict={out_name: [in_name]}
+        )
+        entry = A_dict[out_name][in_name]
+        A_lo = entry["lA"].detach().double().numpy()
+        A_hi = entry["uA"].detach().double().numpy()
+        b_lo = entry["lbias"].detach().double().numpy()
+        b_hi = entry["ubias"].detach().double().numpy()
+    except Exception as exc:
+        raise ToolError(f"auto_LiRPA failed to bound the network ({type(exc).__name__}: {exc})") from exc
+    c_lo, c_hi = concretize(A_lo, b_lo, A_hi, b_hi, lo_np, hi_np)
+    return _widened(lo_np, hi_np, A_lo, b_lo, A_hi, b_hi, c_lo, c_hi, _magnitude(maps, lo_np, hi_np))

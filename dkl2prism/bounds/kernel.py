@@ -1,0 +1,517 @@
+"""Sound bounds of the posterior mean and variance of a DimPosterior over boxes of states.
+
+For one output dimension the GP part is, in standardised units (posterior.py),
+
+    mu(z)  = sum_i alpha_i k(z, z_i),           k(z, z') = s2 exp(-gamma |z - z'|^2),  gamma = 1 / (2 l^2)
+    var(z) = s2 - |L^{-1} k(Z, z)|^2,           L L^T = K + noise I,
+
+and the state-space posterior is mean = m0 + out_shift + out_scale * mu, variance = var_scale * var.
+Each cell is first mapped to a box of kernel inputs z (the cell itself, the network's output box, or one
+output's interval, from the CROWN relaxation). On a box with centre c and half-widths h we intersect
+several sound enclosures (soundness.md §4):
+
+mean
+  * per-term intervals: k(z, z_i) lies between its values at the box point nearest to and farthest
+    from z_i;
+  * linear relaxation + separable quadratic: with t_i = gamma |z - z_i|^2 in [tmin_i, tmax_i], exp(-t)
+    is convex, so it lies below its chord on [tmin_i, tmax_i] and above any tangent. For the upper bound,
+    terms with alpha_i > 0 take the chord and terms with alpha_i < 0 a tangent, giving
+    mu(z) <= const + sum_i beta_i t_i(z), which in w = z - c is gamma (B |w|^2 - 2 v.w) + const with
+    B = sum beta_i, v = sum beta_i (z_i - c): separable in the coordinates of w, so maximised exactly over
+    [-h, h] one coordinate at a time. The tangent points are first the centre, then the maximiser found;
+  * RKHS: |mu(z) - mu(c)| <= |mu|_H d_k(z, c) with |mu|_H^2 = alpha^T K alpha and
+    d_k(z, c)^2 = 2 s2 (1 - exp(-gamma |z - c|^2)), largest at a corner: |z - c|^2 <= |h|^2.
+variance
+  * the posterior standard deviation is 1-Lipschitz in d_k (it is the norm of the posterior-covariance
+    feature map, and k - k_post is a PSD kernel, so d_post <= d_k): sigma(c) - D <= sigma(z) <= sigma(c) + D
+    with D = max over the box of d_k(z, c);
+  * interval arithmetic: k(Z, z) in [k_lo, k_hi] gives L^{-1} k in [L^{-1} k_mid -/+ |L^{-1}| k_rad], hence
+    bounds on |L^{-1} k|^2;
+  * 0 <= var <= s2.
+
+Branch and bound: while the gap between a box's bound and the best value attained at sampled points of
+the box exceeds a tolerance, its sub-boxes are halved along their widest side. A sub-box is dropped only
+if every one of its four bounds is beaten (with margin) by a value attained in the same box, which cannot
+remove the sub-box holding a true extreme; the box's bound is the extreme over ALL remaining sub-boxes.
+All arithmetic is float64 and every result is widened by a margin that covers rounding (see _Prepared).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+from scipy.linalg import solve_triangular
+
+from dkl2prism.bounds.crown import LinearRelaxation, relax_network
+from dkl2prism.errors import DataError
+from dkl2prism.learning.posterior import ActionPosterior, DimPosterior
+
+_EPS = float(np.finfo(np.float64).eps)
+
+
+@dataclass(frozen=True)
+class BranchAndBound:
+    """How hard to tighten: split while a gap exceeds rel_tol * (attained range) + abs_tol * scale,
+    where scale is sqrt(s2) * |alpha|_1 / sqrt(m) for the mean and s2 for the variance (standardised
+    units), for at most max_rounds halvings, with at most max_subboxes sub-boxes alive per chunk."""
+
+    max_rounds: int = 6
+    rel_tol: float = 0.05
+    abs_tol: float = 1e-3
+    max_subboxes: int = 200_000
+    chunk_boxes: int = 8192
+
+    def __post_init__(self) -> None:
+        if self.max_rounds < 0 or self.max_subboxes < 1 or self.chunk_boxes < 1:
+            raise DataError("BranchAndBound: max_rounds must be >= 0, max_subboxes and chunk_boxes >= 1")
+        if not (self.rel_tol >= 0 and self.abs_tol >= 0):
+            raise DataError("BranchAndBound: rel_tol and abs_tol must be >= 0")
+
+
+NO_SPLITTING = BranchAndBound(max_rounds=0)
+
+
+@dataclass(frozen=True)
+class PosteriorBoxBounds:
+    """For every box i and output dimension j and every state x in box i:
+    mean_lo[i, j] <= E[f_j(x)] <= mean_hi[i, j] and var_lo[i, j] <= Var[f_j(x)] <= var_hi[i, j]."""
+
+    mean_lo: np.ndarray  # (N, n)
+    mean_hi: np.ndarray
+    var_lo: np.ndarray
+    var_hi: np.ndarray
+
+
+@dataclass(frozen=True)
+class _Prepared:
+    """Per-DimPosterior constants, recomputed in float64 from the contract's arrays.
+
+    Margins: every quantity below is a short sum of products of numbers bounded by the scales used, so its
+    float64 rounding error is below a few * (m + gamma * |z|^2) * eps times that scale; the margins are
+    taken ~100x larger than that estimate (still negligible against any bound's width).
+    """
+
+    z_train: np.ndarray  # (m, p)
+    alpha: np.ndarray  # (m,)
+    gamma: float
+    s2: float
+    linv: np.ndarray  # (m, m) L^{-1}
+    linv_abs: np.ndarray  # |L^{-1}|
+    rkhs_norm: float  # upper bound of |mu|_H
+    alpha_l1: float
+    mean_margin_per_z2: float  # mean margin = base + per_z2 * max|z|^2 (with the box's |z|)
+    mean_margin_base: float
+    var_margin: float
+
+
+def _prepare(dp: DimPosterior) -> _Prepared:
+    Z = np.asarray(dp.z_train, dtype=np.float64)
+    alpha = np.asarray(dp.alpha, dtype=np.float64)
+    L = np.asarray(dp.chol, dtype=np.float64)
+    m = Z.shape[0]
+    s2 = float(dp.outputscale)
+    gamma = 1.0 / (2.0 * float(dp.lengthscale) ** 2)
+    noise = float(dp.noise)
+    if not (np.all(np.isfinite(Z)) and np.all(np.isfinite(alpha)) and np.all(np.isfinite(L))):
+        raise DataError(f"posterior of dim {dp.dim}: z_train, alpha and chol must be finite")
+    K = dp.kernel(Z)
+    # The variance bounds need L L^T >= K (then the posterior covariance is a PSD kernel and the
+    # Lipschitz argument holds). With E = L L^T - K - noise I, L L^T - K = noise I + E >= 0 if
+    # |E|_2 <= m max|E_ij| < noise. Check it rather than trust it.
+    E = L @ L.T - K - noise * np.eye(m)
+    err = float(np.max(np.abs(E))) if m else 0.0
+    if not np.all(np.triu(L, 1) == 0) or m * err >= 0.5 * noise:
+        raise DataError(
+            f"posterior of dim {dp.dim}: chol is not the lower Cholesky factor of K + noise I "
+            f"(max deviation {err:.3g}, noise {noise:.3g}); recompute it in float64 from z_train and the "
+            "hyper-parameters"
+        )
+    linv = solve_triangular(L, np.eye(m), lower=True)
+    a_l1 = float(np.sum(np.abs(alpha)))
+    norm2 = float(alpha @ K @ alpha)
+    rkhs = float(np.sqrt(max(norm2, 0.0) + 1e-12 * s2 * a_l1**2)) * (1.0 + 1e-12)
+    rel = max(1e-12, 64.0 * m * _EPS)
+    z2_train = float(np.max(np.sum(Z * Z, axis=1))) if m else 0.0
+    # kappa(L) <= sqrt(lambda_max / lambda_min) <= sqrt(m (s2 + noise) / noise): bounds the error of L^{-1}.
+    kappa = float(np.sqrt(max(m, 1) * (s2 + noise) / noise))
+    return _Prepared(
+        z_train=Z,
+        alpha=alpha,
+        gamma=gamma,
+        s2=s2,
+        linv=linv,
+        linv_abs=np.abs(linv),
+        rkhs_norm=rkhs,
+        alpha_l1=a_l1,
+        mean_margin_per_z2=rel * s2 * a_l1 * 4.0 * gamma,
+        mean_margin_base=rel * s2 * a_l1 * (1.0 + 4.0 * gamma * z2_train) + 1e-300,
+        var_margin=s2 * (64.0 * m * kappa * _EPS + 1e-12),
+    )
+
+
+def _mean_upper_quadratic(
+    pre: _Prepared, alpha: np.ndarray, y: np.ndarray, tmin: np.ndarray, tmax: np.ndarray, emin: np.ndarray,
+    h: np.ndarray, t0: np.ndarray,
+) -> tuple[np.ndarray, np.ndarray]:
+    """Upper bound (S,) of sum_i alpha_i exp(-t_i(z)) over each box (without s2) by chord/tangent lines
+    and the separable quadratic; tangents of the alpha_i < 0 terms at t0 (S, m). Also the maximiser w (S, p).
+
+    Lines:  exp(-t) <= emin + sc (t - tmin) on [tmin, tmax], sc = emin * expm1(-(tmax - tmin)) / (tmax - tmin)
+            exp(-t) >= e0 (1 - (t - t0)) everywhere, e0 = exp(-t0).
+    """
+    dt = tmax - tmin
+    small = dt < 1e-12
+    safe_dt = np.where(small, 1.0, dt)
+    # expm1(-dt)/dt -> -1 as dt -> 0; the limit is the tangent at tmin, still a valid upper line up to O(dt).
+    sc = emin * np.where(small, -1.0 + 0.5 * dt, np.expm1(-dt) / safe_dt)
+    e0 = np.exp(-t0)
+    pos = alpha > 0
+    beta = np.where(pos, alpha * sc, -alpha * e0)  # (S, m) coefficient of t_i
+    const = np.where(pos, alpha * (emin - sc * tmin), alpha * e0 * (1.0 + t0))  # (S, m)
+    # sum_i beta_i t_i(w) = gamma (B |w|^2 - 2 v.w + sum beta_i |y_i|^2), y_i = z_i - c.
+    B = np.sum(beta, axis=1)  # (S,)
+    v = np.einsum("sm,smp->sp", beta, y)  # (S, p)
+    base = np.sum(const, axis=1) + pre.gamma * np.einsum("sm,smp->s", beta, y * y)
+    g = pre.gamma
+    # per coordinate: q(w) = gamma (B w^2 - 2 v w) on [-h, h]; a concave q peaks at w = v / B.
+    q_plus = g * (B[:, None] * h * h - 2.0 * v * h)
+    q_minus = g * (B[:, None] * h * h + 2.0 * v * h)
+    concave = B < 0
+    safe_B = np.where(concave, B, -1.0)
+    w_star = np.clip(v / safe_B[:, None], -h, h)
+    q_star = np.where(concave[:, None], g * (B[:, None] * w_star * w_star - 2.0 * v * w_star), -np.inf)
+    q = np.stack([q_minus, q_plus, q_star])  # (3, S, p)
+    pick = np.argmax(q, axis=0)
+    w = np.where(pick == 0, -h, np.where(pick == 1, h, w_star))
+    return base + np.max(q, axis=0).sum(axis=1), w
+
+
+def _box_terms(pre: _Prepared, c: np.ndarray, h: np.ndarray) -> tuple[np.ndarray, ...]:
+    y = pre.z_train[None, :, :] - c[:, None, :]  # (S, m, p)
+    ay = np.abs(y)
+    g = pre.gamma
+    tmin = g * np.sum(np.maximum(ay - h[:, None, :], 0.0) ** 2, axis=2)  # nearest point of the box
+    tmax = g * np.sum((ay + h[:, None, :]) ** 2, axis=2)  # farthest corner
+    t0 = g * np.sum(y * y, axis=2)  # the centre
+    return y, tmin, tmax, t0
+
+
+def _mean_at(pre: _Prepared, z: np.ndarray) -> np.ndarray:
+    d = pre.z_train[None, :, :] - z[:, None, :]
+    return pre.s2 * (np.exp(-pre.gamma * np.sum(d * d, axis=2)) @ pre.alpha)
+
+
+@dataclass(frozen=True)
+class _SubBounds:
+    mean_lo: np.ndarray
+    mean_hi: np.ndarray
+    var_lo: np.ndarray
+    var_hi: np.ndarray
+    # values attained at points of the sub-box (float evaluations; used only to steer and prune)
+    mean_seen_lo: np.ndarray
+    mean_seen_hi: np.ndarray
+    var_seen: np.ndarray
+
+
+def _bound_subboxes(pre: _Prepared, c: np.ndarray, h: np.ndarray) -> _SubBounds:
+    """Sound bounds (standardised units, margins included) over the boxes [c - h, c + h] (S, p)."""
+    s2 = pre.s2
+    y, tmin, tmax, t0 = _box_terms(pre, c, h)
+    emin, emax = np.exp(-tmin), np.exp(-tmax)
+    e0 = np.exp(-t0)
+    a = pre.alpha[None, :]
+    ap, an = np.maximum(a, 0.0), np.minimum(a, 0.0)
+    # per-term intervals
+    hi_int = s2 * np.sum(ap * emin + an * emax, axis=1)
+    lo_int = s2 * np.sum(ap * emax + an * emin, axis=1)
+    # chord/tangent + separable quadratic, tangents at the centre, then at the maximiser found
+    a_b = np.broadcast_to(a, tmin.shape)
+    hi1, w_hi = _mean_upper_quadratic(pre, a_b, y, tmin, tmax, emin, h, t0)
+    nlo1, w_lo = _mean_upper_quadratic(pre, -a_b, y, tmin, tmax, emin, h, t0)
+    t_hi = pre.gamma * np.sum((y - w_hi[:, None, :]) ** 2, axis=2)
+    t_lo = pre.gamma * np.sum((y - w_lo[:, None, :]) ** 2, axis=2)
+    hi2, _ = _mean_upper_quadratic(pre, a_b, y, tmin, tmax, emin, h, np.clip(t_hi, tmin, tmax))
+    nlo2, _ = _mean_upper_quadratic(pre, -a_b, y, tmin, tmax, emin, h, np.clip(t_lo, tmin, tmax))
+    hi_lin = s2 * np.minimum(hi1, hi2)
+    lo_lin = -s2 * np.minimum(nlo1, nlo2)
+    # RKHS around the centre
+    mu_c = s2 * (e0 @ pre.alpha)
+    r2 = np.sum(h * h, axis=1)
+    dk = np.sqrt(2.0 * s2 * -np.expm1(-pre.gamma * r2)) * (1.0 + 1e-12)
+    hi_rk = mu_c + pre.rkhs_norm * dk
+    lo_rk = mu_c - pre.rkhs_norm * dk
+    zmax2 = np.sum((np.abs(c) + h) ** 2, axis=1)
+    mm = pre.mean_margin_base + pre.mean_margin_per_z2 * zmax2
+    mean_hi = np.minimum(np.minimum(hi_int, hi_lin), hi_rk) + mm
+    mean_lo = np.maximum(np.maximum(lo_int, lo_lin), lo_rk) - mm
+    # variance: Lipschitz standard deviation around the centre
+    v_c = (s2 * e0) @ pre.linv.T
+    var_c = s2 - np.sum(v_c * v_c, axis=1)
+    vm = pre.var_margin
+    sd_hi = np.sqrt(np.maximum(var_c + vm, 0.0))
+    sd_lo = np.sqrt(np.maximum(var_c - vm, 0.0))
+    var_hi_lip = (sd_hi + dk) ** 2
+    var_lo_lip = np.maximum(sd_lo - dk, 0.0) ** 2
+    # variance: interval arithmetic through L^{-1}
+    k_mid = 0.5 * s2 * (emin + emax)
+    k_rad = 0.5 * s2 * (emin - emax)
+    v_mid = np.abs(k_mid @ pre.linv.T)
+    v_rad = k_rad @ pre.linv_abs.T
+    var_hi_int = s2 - np.sum(np.maximum(v_mid - v_rad, 0.0) ** 2, axis=1)
+    var_lo_int = s2 - np.sum((v_mid + v_rad) ** 2, axis=1)
+    var_hi = np.minimum(np.minimum(var_hi_lip, var_hi_int + vm), s2 + vm) + vm
+    var_lo = np.maximum(np.maximum(var_lo_lip, var_lo_int - vm), 0.0)
+    var_lo = np.maximum(var_lo - vm, 0.0)
+    # attained values: the centre and the maximiser/minimiser of the quadratic bounds
+    mu_hi_pt = _mean_at(pre, c + w_hi)
+    mu_lo_pt = _mean_at(pre, c + w_lo)
+    return _SubBounds(
+        mean_lo=mean_lo,
+        mean_hi=mean_hi,
+        var_lo=var_lo,
+        var_hi=var_hi,
+        mean_seen_lo=np.minimum(np.minimum(mu_c, mu_lo_pt), mu_hi_pt),
+        mean_seen_hi=np.maximum(np.maximum(mu_c, mu_lo_pt), mu_hi_pt),
+        var_seen=np.clip(var_c, 0.0, s2),
+    )
+
+
+def _bound_in_slices(pre: _Prepared, c: np.ndarray, h: np.ndarray, size: int) -> _SubBounds:
+    """_bound_subboxes on slices of at most ``size`` sub-boxes (bounds the (S, m, p) temporaries)."""
+    if c.shape[0] <= size:
+        return _bound_subboxes(pre, c, h)
+    parts = [_bound_subboxes(pre, c[s : s + size], h[s : s + size]) for s in range(0, c.shape[0], size)]
+    return _SubBounds(*(np.concatenate([getattr(p, f) for p in parts]) for f in _SubBounds.__dataclass_fields__))
+
+
+def _gp_box_bounds(
+    pre: _Prepared, zlo: np.ndarray, zhi: np.ndarray, bnb: BranchAndBound
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Standardised (mu_lo, mu_hi, var_lo, var_hi) over the kernel-input boxes [zlo, zhi] (N, p)."""
+    N = zlo.shape[0]
+    out = [np.empty(N) for _ in range(4)]
+    for s in range(0, N, bnb.chunk_boxes):
+        e = min(N, s + bnb.chunk_boxes)
+        res = _bnb_chunk(pre, zlo[s:e], zhi[s:e], bnb)
+        for o, r in zip(out, res):
+            o[s:e] = r
+    return out[0], out[1], out[2], out[3]
+
+
+def _bnb_chunk(
+    pre: _Prepared, zlo: np.ndarray, zhi: np.ndarray, bnb: BranchAndBound
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    n_box = zlo.shape[0]
+    inf = np.inf
+    # final bounds per box: the tightest over rounds (each round's bound is sound on its own)
+    m_lo, m_hi = np.full(n_box, -inf), np.full(n_box, inf)
+    v_lo, v_hi = np.full(n_box, -inf), np.full(n_box, inf)
+    seen_m_lo, seen_m_hi = np.full(n_box, inf), np.full(n_box, -inf)
+    seen_v_lo, seen_v_hi = np.full(n_box, inf), np.full(n_box, -inf)
+    owner = np.arange(n_box)
+    c = 0.5 * (zlo + zhi)
+    h = 0.5 * (zhi - zlo)
+    m_scale = np.sqrt(pre.s2) * pre.alpha_l1 / np.sqrt(max(pre.alpha.size, 1))
+    for rnd in range(bnb.max_rounds + 1):
+        sb = _bound_in_slices(pre, c, h, bnb.chunk_boxes)
+        # bounds over the alive sub-boxes of each box (the extreme over ALL of them)
+        r_m_hi = np.full(n_box, -inf)
+        r_m_lo = np.full(n_box, inf)
+        r_v_hi = np.full(n_box, -inf)
+        r_v_lo = np.full(n_box, inf)
+        np.maximum.at(r_m_hi, owner, sb.mean_hi)
+        np.minimum.at(r_m_lo, owner, sb.mean_lo)
+        np.maximum.at(r_v_hi, owner, sb.var_hi)
+        np.minimum.at(r_v_lo, owner, sb.var_lo)
+        active = np.zeros(n_box, dtype=bool)
+        active[owner] = True
+        m_hi[active] = np.minimum(m_hi[active], r_m_hi[active])
+        m_lo[active] = np.maximum(m_lo[active], r_m_lo[active])
+        v_hi[active] = np.minimum(v_hi[active], r_v_hi[active])
+        v_lo[active] = np.maximum(v_lo[active], r_v_lo[active])
+        np.minimum.at(seen_m_lo, owner, sb.mean_seen_lo)
+        np.maximum.at(seen_m_hi, owner, sb.mean_seen_hi)
+        np.minimum.at(seen_v_lo, owner, sb.var_seen)
+        np.maximum.at(seen_v_hi, owner, sb.var_seen)
+        if rnd == bnb.max_rounds:
+            break
+        tol_m = bnb.rel_tol * (seen_m_hi - seen_m_lo) + bnb.abs_tol * m_scale
+        tol_v = bnb.rel_tol * (seen_v_hi - seen_v_lo) + bnb.abs_tol * pre.s2
+        need = active & (
+            (m_hi - seen_m_hi > tol_m)
+            | (seen_m_lo - m_lo > tol_m)
+            | (v_hi - seen_v_hi > tol_v)
+            | (seen_v_lo - v_lo > tol_v)
+        )
+        # A sub-box whose every bound is beaten by a value attained in its box cannot hold an extreme.
+        # Attained values carry float error, so beat them by the margins.
+        mm = 2.0 * (pre.mean_margin_base + pre.mean_margin_per_z2 * np.sum((np.abs(c) + h) ** 2, axis=1))
+        vm = 2.0 * pre.var_margin
+        useful = (
+            (sb.mean_hi > seen_m_hi[owner] - mm)
+            | (sb.mean_lo < seen_m_lo[owner] + mm)
+            | (sb.var_hi > seen_v_hi[owner] - vm)
+            | (sb.var_lo < seen_v_lo[owner] + vm)
+        )
+        keep = need[owner] & useful
+        if not np.any(keep) or 2 * int(np.count_nonzero(keep)) > bnb.max_subboxes:
+            break
+        c, h, owner = c[keep], h[keep], owner[keep]
+        # halve every kept sub-box along its widest side (one lengthscale for all sides)
+        d = np.argmax(h, axis=1)
+        rows = np.arange(c.shape[0])
+        h = h.copy()
+        h[rows, d] *= 0.5
+        step = np.zeros_like(c)
+        step[rows, d] = h[rows, d]
+        c = np.concatenate([c - step, c + step])
+        h = np.concatenate([h, h])
+        owner = np.concatenate([owner, owner])
+    return m_lo, m_hi, np.maximum(v_lo, 0.0), np.minimum(v_hi, pre.s2 + 2.0 * pre.var_margin)
+
+
+def _check_state_boxes(lower: Any, upper: Any, n: int, where: str) -> tuple[np.ndarray, np.ndarray]:
+    lo = np.asarray(lower, dtype=np.float64)
+    hi = np.asarray(upper, dtype=np.float64)
+    if lo.ndim != 2 or lo.shape != hi.shape or lo.shape[1] != n:
+        raise DataError(f"{where}: lower and upper must both have shape (N, {n}); got {lo.shape} and {hi.shape}")
+    if not (np.all(np.isfinite(lo)) and np.all(np.isfinite(hi))):
+        raise DataError(f"{where}: box bounds must be finite numbers")
+    if np.any(lo > hi):
+        bad = int(np.flatnonzero(np.any(lo > hi, axis=1))[0])
+        raise DataError(f"{where}: box {bad} has lower > upper ({lo[bad]} > {hi[bad]})")
+    return lo, hi
+
+
+def _state_dim(ap: ActionPosterior) -> int:
+    if ap.network is not None:
+        from dkl2prism.bounds.crown import affine_chain
+
+        return int(affine_chain(ap.network)[0][0].shape[1])
+    return int(ap.dims[0].z_train.shape[1])
+
+
+def _needs_network(ap: ActionPosterior, dims: tuple[int, ...]) -> bool:
+    return any(ap.dims[j].kernel_input != "state" or ap.dims[j].mean_net for j in dims)
+
+
+def _dim_bounds(
+    ap: ActionPosterior,
+    j: int,
+    lo: np.ndarray,
+    hi: np.ndarray,
+    relax: LinearRelaxation | None,
+    bnb: BranchAndBound,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    dp = ap.dims[j]
+    if dp.kernel_input == "state":
+        zlo, zhi = lo, hi
+    else:
+        assert relax is not None
+        if dp.kernel_input == "net_all":
+            zlo, zhi = relax.out_lo, relax.out_hi
+        else:
+            zlo, zhi = relax.out_lo[:, j : j + 1], relax.out_hi[:, j : j + 1]
+    if zlo.shape[1] != dp.z_train.shape[1]:
+        raise DataError(
+            f"dim {j} ({dp.kernel_input}): kernel inputs have {zlo.shape[1]} coordinates but z_train has "
+            f"{dp.z_train.shape[1]}"
+        )
+    pre = _prepare(dp)
+    mu_lo, mu_hi, var_lo, var_hi = _gp_box_bounds(pre, zlo, zhi, bnb)
+    sc = float(dp.out_scale)
+    # mean = out_shift + out_scale * mu (+ g_j): a negative scale swaps the ends.
+    a, b = sc * mu_lo, sc * mu_hi
+    mean_lo = float(dp.out_shift) + np.minimum(a, b)
+    mean_hi = float(dp.out_shift) + np.maximum(a, b)
+    if dp.mean_net:
+        assert relax is not None
+        mean_lo = mean_lo + relax.out_lo[:, j]
+        mean_hi = mean_hi + relax.out_hi[:, j]
+    vs = float(dp.var_scale)
+    var_lo = vs * var_lo
+    var_hi = vs * var_hi
+    # outward rounding of the final arithmetic (a relative hair, then one ulp)
+    pad_m = 4.0 * _EPS * (np.abs(mean_lo) + np.abs(mean_hi))
+    mean_lo = np.nextafter(mean_lo - pad_m, -np.inf)
+    mean_hi = np.nextafter(mean_hi + pad_m, np.inf)
+    var_lo = np.maximum(np.nextafter(var_lo * (1.0 - 4.0 * _EPS), -np.inf), 0.0)
+    var_hi = np.nextafter(var_hi * (1.0 + 4.0 * _EPS), np.inf)
+    return mean_lo, mean_hi, var_lo, var_hi
+
+
+def _relaxation_for(
+    ap: ActionPosterior, lo: np.ndarray, hi: np.ndarray, relaxation: LinearRelaxation | None
+) -> LinearRelaxation:
+    if ap.network is None:
+        raise DataError("this posterior's kernel inputs need a network, but ActionPosterior.network is None")
+    if relaxation is None:
+        return relax_network(ap.network, lo, hi)
+    if relaxation.n_boxes != lo.shape[0] or relaxation.lower.shape[1] != lo.shape[1]:
+        raise DataError(
+            f"the given relaxation has {relaxation.n_boxes} boxes of dimension {relaxation.lower.shape[1]}, "
+            f"but {lo.shape[0]} boxes of dimension {lo.shape[1]} are bounded; pass the relaxation of these boxes"
+        )
+    if not np.all((lo >= relaxation.lower) & (hi <= relaxation.upper)):
+        raise DataError(
+            "the given relaxation was computed on other boxes (some box is not inside the relaxation's box); "
+            "use LinearRelaxation.on_boxes to restrict a parent's relaxation to its children"
+        )
+    return relaxation
+
+
+def action_posterior_bounds(
+    ap: ActionPosterior,
+    lower: np.ndarray,
+    upper: np.ndarray,
+    relaxation: LinearRelaxation | None = None,
+    bnb: BranchAndBound | None = None,
+) -> PosteriorBoxBounds:
+    """Mean and variance bounds of every output dimension of ``ap`` over the state boxes [lower, upper]
+    (N, n). The network is relaxed once for all dimensions unless ``relaxation`` (of these boxes, or of
+    boxes containing them) is given."""
+    bnb = bnb or BranchAndBound()
+    n = _state_dim(ap)
+    lo, hi = _check_state_boxes(lower, upper, n, "action_posterior_bounds")
+    dims = tuple(range(len(ap.dims)))
+    relax = _relaxation_for(ap, lo, hi, relaxation) if _needs_network(ap, dims) else None
+    cols = [_dim_bounds(ap, j, lo, hi, relax, bnb) for j in dims]
+    return PosteriorBoxBounds(
+        mean_lo=np.stack([c[0] for c in cols], axis=1),
+        mean_hi=np.stack([c[1] for c in cols], axis=1),
+        var_lo=np.stack([c[2] for c in cols], axis=1),
+        var_hi=np.stack([c[3] for c in cols], axis=1),
+    )
+
+
+def posterior_bounds(
+    model: Any,
+    action: int,
+    dim: int,
+    lower: np.ndarray,
+    upper: np.ndarray,
+    relaxation: LinearRelaxation | None = None,
+    bnb: BranchAndBound | None = None,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """(mean_lo, mean_hi, var_lo, var_hi), each (N,), of output ``dim`` under ``action`` over the boxes.
+
+    ``model`` is a learned model with ``.actions`` (a sequence of ActionPosterior) or an ActionPosterior.
+    """
+    if isinstance(model, ActionPosterior):
+        ap = model
+    else:
+        actions = getattr(model, "actions", None)
+        if actions is None:
+            raise DataError(f"posterior_bounds needs a model with .actions or an ActionPosterior, got {type(model).__name__}")
+        if not (0 <= int(action) < len(actions)):
+            raise DataError(f"action {action} is out of range: the model has actions 0..{len(actions) - 1}")
+        ap = actions[int(action)]
+    if not (0 <= int(dim) < len(ap.dims)):
+        raise DataError(f"dim {dim} is out of range: the model has output dimensions 0..{len(ap.dims) - 1}")
+    bnb = bnb or BranchAndBound()
+    n = _state_dim(ap)
+    lo, hi = _check_state_boxes(lower, upper, n, "posterior_bounds")
+    relax = _relaxation_for(ap, lo, hi, relaxation) if _needs_network(ap, (int(dim),)) else None
+    return _dim_bounds(ap, int(dim), lo, hi, relax, bnb)

@@ -1,0 +1,108 @@
+"""Held-out variance inflation: make the model's 2σ intervals honest (calibration.md).
+
+Naive DKL is over-confident: the network feature map places distant states next to each other, so
+the GP believes it has data where it has none. The fix, per action a and output dimension j, is one
+inflation factor c_aj ≥ 1 on the latent variance, var_aj(x) -> c_aj var_aj(x), chosen on held-out
+noisy samples (x_i, y_i) that neither the network nor the GP saw.
+
+A held-out target is y = f(x) + v with v ~ N(0, σ_v²) known, so a calibrated model predicts
+y - μ(x) ~ N(0, c var(x) + σ_v²). The sample i is covered at level c when
+
+    |y_i - μ(x_i)| ≤ 2 sqrt(c var(x_i) + σ_v²)   ⇔   c ≥ c_i := ((y_i - μ(x_i))² / 4 - σ_v²) / var(x_i),
+
+(c_i = 0 when the residual is already inside the noise-only band; c_i = +inf when var(x_i) = 0 and it is
+not). The share covered is the empirical CDF of the c_i at c, so the smallest c reaching the nominal
+share q = 0.954 (a Gaussian's 2σ mass) is the ceil(q N)-th smallest c_i; we take c = max(1, that).
+Inflation only ever widens the model (c ≥ 1): calibration never makes a model tighter.
+
+Coverage is recorded honestly, by two-fold cross-fitting: the held-out set is split in two halves,
+c is chosen on one half and the coverage measured on the other (and vice versa); the recorded coverage
+is the mean of the two out-of-fold shares. The factor actually stored is chosen on the whole set. A
+model whose cross-fitted coverage is below ``ModelConfig.coverage_required`` in any (action, dim) is
+flagged (``calibrated_ok = False``); the pipeline warns loudly.
+
+The factor is capped at ``MAX_INFLATION``; a cap that binds means the model cannot be made honest by
+inflation alone and shows up as low coverage.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+NOMINAL_COVERAGE = 0.9545  # P(|N(0,1)| ≤ 2)
+MAX_INFLATION = 1e6
+
+
+@dataclass(frozen=True)
+class CalibrationRecord:
+    """Per (action, output dimension) inflation factors and held-out 2σ coverage."""
+
+    inflation: np.ndarray  # (A, n) c ≥ 1 folded into var_scale (all ones when calibration is off)
+    holdout_coverage_raw: np.ndarray  # (A, n) held-out share covered with c = 1
+    holdout_coverage: np.ndarray  # (A, n) cross-fitted held-out share covered with the calibrated c
+    n_holdout: np.ndarray  # (A,) held-out points per action
+    coverage_required: float
+    calibrated: bool  # was inflation applied
+
+    @property
+    def calibrated_ok(self) -> bool:
+        return bool(np.all(self.holdout_coverage >= self.coverage_required))
+
+    def to_json(self) -> dict[str, object]:
+        return {
+            "inflation": self.inflation.tolist(),
+            "holdout_coverage_raw": self.holdout_coverage_raw.tolist(),
+            "holdout_coverage": self.holdout_coverage.tolist(),
+            "n_holdout": self.n_holdout.tolist(),
+            "coverage_required": self.coverage_required,
+            "calibrated": self.calibrated,
+        }
+
+    @staticmethod
+    def from_json(d: dict[str, object]) -> CalibrationRecord:
+        return CalibrationRecord(
+            inflation=np.asarray(d["inflation"], dtype=np.float64),
+            holdout_coverage_raw=np.asarray(d["holdout_coverage_raw"], dtype=np.float64),
+            holdout_coverage=np.asarray(d["holdout_coverage"], dtype=np.float64),
+            n_holdout=np.asarray(d["n_holdout"], dtype=np.int64),
+            coverage_required=float(d["coverage_required"]),  # type: ignore[arg-type]
+            calibrated=bool(d["calibrated"]),
+        )
+
+
+def required_inflation(resid: np.ndarray, var: np.ndarray, noise_var: np.ndarray) -> np.ndarray:
+    """c_i per sample and dimension (N, n): the smallest c that covers sample i (module docstring)."""
+    excess = resid**2 / 4.0 - noise_var[None, :]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        c = np.where(excess <= 0.0, 0.0, excess / var)
+    return np.where((excess > 0.0) & (var <= 0.0), np.inf, c)
+
+
+def inflation_for(c_i: np.ndarray, target: float = NOMINAL_COVERAGE) -> np.ndarray:
+    """Smallest c ≥ 1 per column with share(c_i ≤ c) ≥ target (the ceil(target N)-th order statistic)."""
+    n = c_i.shape[0]
+    k = min(n, int(np.ceil(target * n))) - 1
+    c = np.partition(c_i, k, axis=0)[k]
+    return np.clip(c, 1.0, MAX_INFLATION)
+
+
+def coverage_at(c_i: np.ndarray, c: np.ndarray) -> np.ndarray:
+    """Share per column of samples covered at inflation c."""
+    return np.mean(c_i <= c[None, :], axis=0)
+
+
+def calibrate_action(resid: np.ndarray, var: np.ndarray, noise_var: np.ndarray, rng: np.random.Generator
+                     ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """For one action: (inflation (n,), raw coverage (n,), cross-fitted calibrated coverage (n,))."""
+    c_i = required_inflation(resid, var, noise_var)
+    c = inflation_for(c_i)
+    raw = coverage_at(c_i, np.ones(c_i.shape[1]))
+    perm = rng.permutation(c_i.shape[0])
+    half = c_i.shape[0] // 2
+    fold_a, fold_b = c_i[perm[:half]], c_i[perm[half:]]
+    if half == 0:
+        return c, raw, coverage_at(c_i, c)
+    cross = 0.5 * (coverage_at(fold_b, inflation_for(fold_a)) + coverage_at(fold_a, inflation_for(fold_b)))
+    return c, raw, cross

@@ -1,0 +1,221 @@
+"""Product of the IMDP abstraction with the specification's DFA.
+
+Semantics (soundness.md §5, LTLf by prefix): the DFA reads the label of the state the system *enters*.
+From product state (q, s) under action a the IMDP moves to q' with probability in [P̌(q,a,q'), P̂(q,a,q')]
+and the DFA to s' = δ(s, L(q')); the initial product state of cell q is (q, δ(s₀, L(q))).
+
+Absorbing sinks, always present and always first:
+- ``accept`` (index 0): every pair whose DFA state is accepting (the run has satisfied φ for good);
+- ``reject`` (1): every pair whose DFA state cannot reach acceptance any more;
+- ``outside`` (2): the IMDP's "outside" state (leaving X fails φ whatever the DFA says);
+- ``truncated`` (3): the IMDP's "truncated" lump: a failure for p̌, a success for p̂ (soundness.md §2).
+Successors that fall into the same sink are merged into one entry [Σ lo, min(1, Σ hi)]. That is exact: the
+sink's members are one and the same product state, and with the other successors' masses fixed the sink's
+total mass ranges over exactly that interval (intersected with what is left to 1).
+
+Only pairs reachable from the initial pairs of the cells are built: a breadth-first search whose frontier is
+an array of pair codes q·|S| + s, expanded for all its states, rows and entries at once.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from dkl2prism.errors import SpecError
+from dkl2prism.imdp.model import IMDP, SINK_ACTION
+from dkl2prism.spec.dfa import DFA
+
+ACCEPT, REJECT, OUTSIDE, TRUNCATED = 0, 1, 2, 3
+N_SINKS = 4
+SINK_NAMES = ("accept", "reject", "outside", "truncated")
+
+
+@dataclass(frozen=True)
+class Product:
+    """The product IMDP × DFA in the IMDP's CSR layout (rows grouped by state, entries by row, columns
+    strictly ascending within a row). States 0..3 are the sinks, then the reachable pairs (cell, DFA state)."""
+
+    n_states: int
+    action_names: tuple[str, ...]
+    row_group: np.ndarray  # (n_states+1,) int64
+    row_action: np.ndarray  # (R,) int64, SINK_ACTION for the sinks' self-loops
+    row_ptr: np.ndarray  # (R+1,) int64
+    col: np.ndarray  # (nnz,) int64
+    lo: np.ndarray  # (nnz,) float64
+    hi: np.ndarray  # (nnz,) float64
+    pair_cell: np.ndarray  # (n_states,) IMDP state of each product state, -1 for the sinks
+    pair_dfa: np.ndarray  # (n_states,) DFA state of each product state, -1 for the sinks
+    initial_state_of_cell: np.ndarray  # (n_cells,) product state in which a run from that cell starts
+    n_cells: int
+    n_dfa_states: int
+    dfa_propositions: tuple[str, ...]
+
+    accept: int = ACCEPT
+    reject: int = REJECT
+    outside: int = OUTSIDE
+    truncated: int = TRUNCATED
+
+    @property
+    def n_rows(self) -> int:
+        return int(self.row_action.shape[0])
+
+    @property
+    def n_transitions(self) -> int:
+        return int(self.col.shape[0])
+
+    @property
+    def row_state(self) -> np.ndarray:
+        return np.repeat(np.arange(self.n_states, dtype=np.int64), np.diff(self.row_group))
+
+    @property
+    def fail_states(self) -> np.ndarray:
+        """The absorbing failures of the optimistic bound p̂ (truncated is *not* one of them)."""
+        return np.array([self.reject, self.outside], dtype=np.int64)
+
+    def as_imdp(self) -> IMDP:
+        """The product as an :class:`IMDP` (labels "accept", "fail", "truncated", "init"), e.g. to export it."""
+        init = np.unique(self.initial_state_of_cell)
+        return IMDP(
+            n_states=self.n_states,
+            action_names=self.action_names,
+            row_group=self.row_group,
+            row_action=self.row_action,
+            row_ptr=self.row_ptr,
+            col=self.col,
+            lo=self.lo,
+            hi=self.hi,
+            propositions=("accept", "fail", "init", "truncated"),
+            labels=(np.array([self.accept]), np.sort(self.fail_states), init, np.array([self.truncated])),
+            n_cells=0,
+            special_states={name: i for i, name in enumerate(SINK_NAMES)},
+            check=False,
+        )
+
+
+def state_letters(imdp: IMDP, dfa: DFA) -> np.ndarray:
+    """(imdp.n_states,) the DFA letter of every IMDP state: bit i set iff it carries ``dfa.propositions[i]``.
+    IMDP propositions that the formula does not use are ignored."""
+    letters = np.zeros(imdp.n_states, dtype=np.int64)
+    for i, p in enumerate(dfa.propositions):
+        if p not in imdp.propositions:
+            raise SpecError(
+                f"the formula uses proposition {p!r} but the IMDP labels no state with it; its labels are: "
+                f"{', '.join(imdp.propositions) if imdp.propositions else '(none)'}"
+            )
+        states = imdp.labels[imdp.propositions.index(p)]
+        letters[states] |= 1 << i
+    return letters
+
+
+def _ranges(starts: np.ndarray, counts: np.ndarray) -> np.ndarray:
+    """Concatenation of arange(starts[i], starts[i] + counts[i]) for all i, without a Python loop."""
+    total = int(counts.sum())
+    if total == 0:
+        return np.zeros(0, dtype=np.int64)
+    offsets = np.cumsum(counts) - counts  # position of each range's first element in the output
+    return np.repeat(starts - offsets, counts) + np.arange(total, dtype=np.int64)
+
+
+def build_product(imdp: IMDP, dfa: DFA) -> Product:
+    """Build the reachable part of IMDP × DFA (see the module docstring for the semantics)."""
+    n_dfa = dfa.n_states
+    letters = state_letters(imdp, dfa)
+    accepting = dfa.accepting
+    rejecting = dfa.rejecting
+    special = imdp.special_states
+    outside = special.get("outside", -1)
+    truncated = special.get("truncated", -1)
+    # product index of each pair code q*n_dfa + s; -1 until discovered
+    index = np.full(imdp.n_states * n_dfa, -1, dtype=np.int64)
+    n_found = N_SINKS
+
+    def resolve(q_next: np.ndarray, s_next: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Product index of each successor (q', s') and the newly discovered pair codes (sorted)."""
+        nonlocal n_found
+        target = np.full(q_next.shape, -1, dtype=np.int64)
+        target[accepting[s_next]] = ACCEPT
+        target[rejecting[s_next]] = REJECT
+        target[q_next == truncated] = TRUNCATED  # special IMDP states override the DFA
+        target[q_next == outside] = OUTSIDE
+        is_pair = target < 0
+        codes = q_next[is_pair] * n_dfa + s_next[is_pair]
+        new = np.unique(codes[index[codes] < 0])
+        index[new] = n_found + np.arange(new.size, dtype=np.int64)
+        n_found += int(new.size)
+        target[is_pair] = index[codes]
+        return target, new
+
+    cells = np.arange(imdp.n_cells, dtype=np.int64)
+    initial_state_of_cell, frontier = resolve(cells, dfa.delta[dfa.initial, letters[cells]])
+
+    pair_codes: list[np.ndarray] = []
+    pair_rows: list[np.ndarray] = []  # IMDP rows of the product rows, in product-row order
+    entry_src: list[np.ndarray] = []  # IMDP entries of the product entries
+    entry_tgt: list[np.ndarray] = []
+    while frontier.size:
+        q, s = frontier // n_dfa, frontier % n_dfa
+        row_count = imdp.row_group[q + 1] - imdp.row_group[q]
+        rows = _ranges(imdp.row_group[q], row_count)
+        entry_count = imdp.row_ptr[rows + 1] - imdp.row_ptr[rows]
+        entries = _ranges(imdp.row_ptr[rows], entry_count)
+        dfa_of_entry = np.repeat(np.repeat(s, row_count), entry_count)
+        q_next = imdp.col[entries]
+        target, new = resolve(q_next, dfa.delta[dfa_of_entry, letters[q_next]])
+        pair_codes.append(frontier)
+        pair_rows.append(rows)
+        entry_src.append(entries)
+        entry_tgt.append(target)
+        frontier = new
+
+    codes = np.concatenate(pair_codes) if pair_codes else np.zeros(0, dtype=np.int64)
+    rows = np.concatenate(pair_rows) if pair_rows else np.zeros(0, dtype=np.int64)
+    src = np.concatenate(entry_src) if entry_src else np.zeros(0, dtype=np.int64)
+    tgt = np.concatenate(entry_tgt) if entry_tgt else np.zeros(0, dtype=np.int64)
+    n_states = N_SINKS + codes.size  # codes are in product-index order: frontiers are numbered consecutively
+    q_of_pair = codes // n_dfa
+
+    # rows: the sinks' self-loops first, then the pairs' rows (all actions of their IMDP state)
+    row_group = np.concatenate(
+        [np.arange(N_SINKS + 1), N_SINKS + np.cumsum(imdp.row_group[q_of_pair + 1] - imdp.row_group[q_of_pair])]
+    ).astype(np.int64)
+    row_action = np.concatenate([np.full(N_SINKS, SINK_ACTION), imdp.row_action[rows]]).astype(np.int64)
+    n_rows = row_action.size
+    entry_row = np.concatenate(
+        [np.arange(N_SINKS), N_SINKS + np.repeat(np.arange(rows.size), imdp.row_ptr[rows + 1] - imdp.row_ptr[rows])]
+    ).astype(np.int64)
+    entry_col = np.concatenate([np.arange(N_SINKS), tgt]).astype(np.int64)
+    entry_lo = np.concatenate([np.ones(N_SINKS), imdp.lo[src]])
+    entry_hi = np.concatenate([np.ones(N_SINKS), imdp.hi[src]])
+
+    # sort each row's entries by column and merge the ones that reached the same sink
+    key = entry_row * n_states + entry_col
+    order = np.argsort(key, kind="stable")
+    key = key[order]
+    first = np.ones(key.size, dtype=bool)
+    first[1:] = key[1:] != key[:-1]
+    starts = np.flatnonzero(first)
+    lo = np.minimum(np.add.reduceat(entry_lo[order], starts), 1.0)
+    hi = np.minimum(np.add.reduceat(entry_hi[order], starts), 1.0)
+    merged_row = entry_row[order][starts]
+    col = entry_col[order][starts]
+    row_ptr = np.zeros(n_rows + 1, dtype=np.int64)
+    row_ptr[1:] = np.cumsum(np.bincount(merged_row, minlength=n_rows))
+
+    return Product(
+        n_states=int(n_states),
+        action_names=imdp.action_names,
+        row_group=row_group,
+        row_action=row_action,
+        row_ptr=row_ptr,
+        col=col,
+        lo=lo,
+        hi=hi,
+        pair_cell=np.concatenate([np.full(N_SINKS, -1), q_of_pair]).astype(np.int64),
+        pair_dfa=np.concatenate([np.full(N_SINKS, -1), codes % n_dfa]).astype(np.int64),
+        initial_state_of_cell=initial_state_of_cell,
+        n_cells=imdp.n_cells,
+        n_dfa_states=n_dfa,
+        dfa_propositions=dfa.propositions,
+    )

@@ -1,0 +1,352 @@
+"""Robust strategy synthesis and the bounds p̌, p̂ with Storm, on the product IMDP × DFA, in memory.
+
+Three value iterations (storm.md):
+1. strategy: Pmax=? [F "accept"] with ROBUST resolution (controller maximises, the intervals minimise),
+   with a memoryless deterministic scheduler;
+2. p̌: with that strategy fixed, min over the intervals of P(F accept). "truncated" is not "accept", so it
+   counts as a failure;
+3. p̂: with the strategy fixed, 1 − min over the intervals of P(F fail), fail = {reject, outside}; since
+   P(F accept) ≤ 1 − P(F fail) for every resolution, p̂ ≥ max over the intervals of P(F accept ∪ truncated).
+Storm's robust value iteration approaches each of these minima from below and stops on a precision test,
+so 2. under-approximates p̌ and 3. over-approximates p̂: both stay sound when it stops early.
+
+Zero lower bounds: Storm refuses unbounded reachability on interval models with a [0, u] entry ("requires
+graph-preservation"). :func:`lump_zero_lower_bounds` replaces, in each row, the [0, u] entries by one entry
+to the "truncated" sink with [δ, min(1, Σ u)], δ = min(ε, 1 − Σ kept lower) (storm.md). Every distribution of
+the old row maps to one of the new row with the same mass on the kept successors, except that mass moved to
+"truncated" (and, when the old lump carried less than δ, up to δ taken from the kept successors' slack). As
+"truncated" is a failure for p̌ and a success for p̂, this can only lower p̌ and raise p̂: both stay sound.
+"""
+
+from __future__ import annotations
+
+import time
+import warnings
+from collections.abc import Callable
+from dataclasses import dataclass, replace
+from typing import Any
+
+import numpy as np
+
+from dkl2prism.errors import ConfigError, ImdpError, ToolError
+from dkl2prism.imdp.model import IMDP, SINK_ACTION
+from dkl2prism.spec.dfa import ltlf_to_dfa
+from dkl2prism.spec.product import Product, build_product
+
+DEFAULT_PRECISION = 1e-6
+LUMP_EPSILON = 1e-12  # δ of the lumped edge: the mass the adversary must then send to "truncated" each step
+
+Progress = Callable[[str], None]
+
+
+@dataclass(frozen=True)
+class SynthesisTimings:
+    build_s: float  # product → Storm model
+    strategy_s: float  # robust Pmax with scheduler
+    lower_s: float  # p̌ of the fixed strategy
+    upper_s: float  # p̂ of the fixed strategy
+    total_s: float
+
+
+@dataclass(frozen=True)
+class SynthesisResult:
+    """Per product state: the strategy's action (−1 at the sinks) and the bounds [p̌, p̂] on the probability of
+    satisfying φ under it; per cell: the same read at the cell's initial product state."""
+
+    strategy: np.ndarray  # (n_states,) int64
+    p_lo: np.ndarray  # (n_states,) float64
+    p_hi: np.ndarray  # (n_states,) float64
+    cell_action: np.ndarray  # (n_cells,) int64
+    cell_p_lo: np.ndarray  # (n_cells,)
+    cell_p_hi: np.ndarray  # (n_cells,)
+    pair_cell: np.ndarray  # (n_states,) as in the product
+    pair_dfa: np.ndarray  # (n_states,)
+    n_cells: int
+    n_dfa_states: int
+    action_names: tuple[str, ...]
+    precision: float
+    n_lumped_rows: int  # rows whose zero lower bounds were lumped into "truncated"
+    timings: SynthesisTimings
+
+    def table(self, values: np.ndarray, fill: float | int) -> np.ndarray:
+        """(n_cells, n_dfa_states) table of a per-product-state array; ``fill`` where no pair was built."""
+        out = np.full((self.n_cells, self.n_dfa_states), fill, dtype=np.asarray(values).dtype)
+        pairs = self.pair_cell >= 0
+        cells = self.pair_cell[pairs]
+        in_cells = cells < self.n_cells  # pairs of non-cell IMDP states (if any) have no row in the table
+        out[cells[in_cells], self.pair_dfa[pairs][in_cells]] = np.asarray(values)[pairs][in_cells]
+        return out
+
+    def strategy_table(self) -> np.ndarray:
+        """(n_cells, n_dfa_states) action index for the controller, −1 where the pair is unreachable."""
+        return self.table(self.strategy, -1)
+
+
+# -- transformations ------------------------------------------------------------------------------------
+
+
+def lump_zero_lower_bounds(product: Product, epsilon: float = LUMP_EPSILON) -> tuple[Product, int]:
+    """Make the product graph-preserving (no zero lower bound) soundly for p̌ and p̂; see the module
+    docstring. Returns the new product and the number of rows changed. Entries [0, 0] are simply dropped."""
+    lo, hi, col = product.lo, product.hi, product.col
+    entry_row = np.repeat(np.arange(product.n_rows, dtype=np.int64), np.diff(product.row_ptr))
+    zero = lo <= 0.0
+    if not zero.any():
+        return product, 0
+    keep = ~zero
+    kept_lo = np.bincount(entry_row[keep], weights=lo[keep], minlength=product.n_rows)
+    zero_hi = np.bincount(entry_row[zero], weights=hi[zero], minlength=product.n_rows)
+    has_zero = np.bincount(entry_row[zero], minlength=product.n_rows) > 0
+    delta = np.minimum(epsilon, 1.0 - kept_lo)
+    # a lump is needed where zero entries could carry mass and the kept lower bounds leave room for δ > 0;
+    # where Σ kept lower ≥ 1 every distribution puts no mass on the zero entries, so dropping them is exact
+    lump = has_zero & (zero_hi > 0) & (delta > 0)
+    lump_rows = np.flatnonzero(lump)
+    new_row = np.concatenate([entry_row[keep], lump_rows])
+    new_col = np.concatenate([col[keep], np.full(lump_rows.size, product.truncated, dtype=np.int64)])
+    new_lo = np.concatenate([lo[keep], delta[lump_rows]])
+    new_hi = np.concatenate([hi[keep], np.minimum(1.0, zero_hi[lump_rows])])
+    key = new_row * product.n_states + new_col
+    order = np.argsort(key, kind="stable")
+    key = key[order]
+    first = np.ones(key.size, dtype=bool)
+    first[1:] = key[1:] != key[:-1]
+    starts = np.flatnonzero(first)
+    merged_row = new_row[order][starts]
+    if np.bincount(merged_row, minlength=product.n_rows).min(initial=1) < 1:
+        raise ImdpError("a row has only [0, 0] entries; it admits no distribution")
+    row_ptr = np.zeros(product.n_rows + 1, dtype=np.int64)
+    row_ptr[1:] = np.cumsum(np.bincount(merged_row, minlength=product.n_rows))
+    out = replace(
+        product,
+        row_ptr=row_ptr,
+        col=new_col[order][starts],
+        lo=np.minimum(1.0, np.add.reduceat(new_lo[order], starts)),
+        hi=np.minimum(1.0, np.add.reduceat(new_hi[order], starts)),
+    )
+    return out, int(has_zero.sum())
+
+
+# -- Storm ----------------------------------------------------------------------------------------------
+
+
+def _stormpy() -> Any:
+    try:
+        import stormpy
+        import stormpy.developer.storage  # noqa: F401
+    except ImportError as exc:  # pragma: no cover - stormpy is a dependency
+        raise ToolError(f"stormpy is not installed ({exc}): pip install stormpy") from None
+    return stormpy
+
+
+def build_storm_model(
+    row_group: np.ndarray,
+    row_ptr: np.ndarray,
+    col: np.ndarray,
+    lo: np.ndarray,
+    hi: np.ndarray,
+    labels: dict[str, np.ndarray],
+) -> Any:
+    """A Storm interval MDP (``SparseMdp[Interval]``) from CSR arrays, built in memory.
+
+    Storm's builder takes one ``Interval`` object per entry (created in Python, the dominant cost) and the
+    rows/columns/row-group starts as sequences in one call.
+    """
+    stormpy = _stormpy()
+    st = stormpy.developer.storage
+    interval = stormpy.Interval
+    n_states = int(row_group.shape[0] - 1)
+    n_rows = int(row_ptr.shape[0] - 1)
+    entry_row = np.repeat(np.arange(n_rows, dtype=np.int64), np.diff(row_ptr))
+    values = np.frompyfunc(interval, 2, 1)(lo, hi)  # one Interval per entry: the dominant cost (≈0.5–1.5 µs)
+    builder = st.SparseMatrixBuilder[interval](
+        rows=n_rows,
+        columns=n_states,
+        entries=int(col.shape[0]),
+        force_dimensions=False,
+        has_custom_row_grouping=True,
+        row_groups=n_states,
+    )
+    builder.add_next_values(entry_row.tolist(), col.tolist(), values, row_group[:-1].tolist())
+    matrix = builder.build(n_rows, n_states, n_states)
+    labeling = st.StateLabeling(n_states)
+    for name, states in labels.items():
+        labeling.add_label(name)
+        labeling.set_states(name, st.BitVector(n_states, np.asarray(states, dtype=np.int64).tolist()))
+    components = st.SparseModelComponents[interval](transition_matrix=matrix, state_labeling=labeling)
+    return st.SparseMdp[interval](components)
+
+
+def _environment(precision: float) -> Any:
+    stormpy = _stormpy()
+    env = stormpy.Environment()
+    min_max = env.solver().min_max()
+    # robust value iteration is the only method for interval models; naming it avoids Storm's fallback warning
+    min_max.method = stormpy.developer.MinMaxMethod.VALUE_ITERATION
+    min_max.precision = stormpy.Rational(float(precision))
+    return env
+
+
+def _check(model: Any, prop: str, mode: str, env: Any, scheduler: bool = False) -> Any:
+    stormpy = _stormpy()
+    formula = stormpy.parse_properties(prop)[0]
+    try:
+        return stormpy.model_checking(
+            model,
+            formula,
+            environment=env,
+            uncertainty_resolution_mode=getattr(stormpy.UncertaintyResolutionMode, mode),
+            extract_scheduler=scheduler,
+        )
+    except RuntimeError as exc:
+        hint = ""
+        if "graph-preservation" in str(exc):
+            hint = " (the model has [0, u] intervals; make it graph-preserving with lump_zero_lower_bounds)"
+        raise ToolError(f"Storm failed on {prop} ({mode}): {exc}{hint}") from None
+
+
+def check_reachability(
+    model: Any, label: str, mode: str, precision: float = DEFAULT_PRECISION, maximise: bool = True
+) -> tuple[np.ndarray, Any]:
+    """Storm's value of P{max|min}=? [F label] under an uncertainty resolution mode ("ROBUST", "MINIMIZE", ...)
+    for every state, and the scheduler (for an MDP). Low-level: :func:`synthesize` is the pipeline's entry."""
+    prop = f'P{"max" if maximise else "min"}=? [F "{label}"]'
+    result = _check(model, prop, mode, _environment(precision), scheduler=True)
+    return np.asarray(result.get_value_vector(), dtype=np.float64), result.get_scheduler()
+
+
+def _scheduler_rows(scheduler: Any, row_group: np.ndarray) -> np.ndarray:
+    """Global row chosen by a memoryless deterministic scheduler in each state (vectorised through Storm's
+    action support: the set of rows the scheduler uses, exactly one per state)."""
+    support = scheduler.compute_action_support(row_group.tolist())
+    rows = np.fromiter(iter(support), dtype=np.int64)  # iterating a BitVector yields its set indices
+    if rows.size != row_group.shape[0] - 1 or not np.all(np.searchsorted(row_group, rows, side="right") - 1
+                                                          == np.arange(rows.size)):
+        raise ToolError("Storm's scheduler is not memoryless deterministic with one choice per state")
+    return rows
+
+
+def _induced(product: Product, rows: np.ndarray, labels: dict[str, np.ndarray]) -> Any:
+    """The interval DTMC (an interval MDP with one row per state) of a fixed strategy: row ``rows[s]``."""
+    counts = product.row_ptr[rows + 1] - product.row_ptr[rows]
+    starts = product.row_ptr[rows]
+    offsets = np.cumsum(counts) - counts
+    entries = np.repeat(starts - offsets, counts) + np.arange(int(counts.sum()), dtype=np.int64)
+    row_ptr = np.concatenate([[0], np.cumsum(counts)]).astype(np.int64)
+    return build_storm_model(
+        np.arange(product.n_states + 1, dtype=np.int64),
+        row_ptr,
+        product.col[entries],
+        product.lo[entries],
+        product.hi[entries],
+        labels,
+    )
+
+
+def _labels(product: Product) -> dict[str, np.ndarray]:
+    return {
+        "accept": np.array([product.accept]),
+        "fail": np.sort(product.fail_states),
+        "init": np.unique(product.initial_state_of_cell),
+    }
+
+
+def _strategy_rows(product: Product, strategy: np.ndarray) -> np.ndarray:
+    """Row of each state for a per-state action (−1: the state's first row, e.g. a sink's self-loop)."""
+    strategy = np.asarray(strategy, dtype=np.int64)
+    if strategy.shape != (product.n_states,):
+        raise ImdpError(f"a strategy needs one action per product state ({product.n_states}), got {strategy.shape}")
+    row_state = product.row_state
+    match = product.row_action == strategy[row_state]
+    first = product.row_group[:-1]
+    rows = first.copy()
+    hit = np.flatnonzero(match)
+    # the last matching row wins; rows of one state have distinct actions in a valid IMDP
+    rows[row_state[hit]] = hit
+    found = np.zeros(product.n_states, dtype=bool)
+    found[row_state[hit]] = True
+    bad = ~found & (strategy >= 0)
+    if bad.any():
+        s = int(np.argmax(bad))
+        raise ImdpError(f"product state {s} has no row for action {int(strategy[s])}")
+    return rows
+
+
+def evaluate_strategy(
+    product: Product, strategy: np.ndarray, precision: float = DEFAULT_PRECISION
+) -> tuple[np.ndarray, np.ndarray]:
+    """(p̌, p̂) per product state of a fixed memoryless strategy (action per state), as in :func:`synthesize`."""
+    product, _ = lump_zero_lower_bounds(product)
+    labels = _labels(product)
+    model = _induced(product, _strategy_rows(product, strategy), labels)
+    env = _environment(precision)
+    p_lo = np.asarray(_check(model, 'Pmin=? [F "accept"]', "MINIMIZE", env).get_value_vector())
+    p_fail = np.asarray(_check(model, 'Pmin=? [F "fail"]', "MINIMIZE", env).get_value_vector())
+    return p_lo, 1.0 - p_fail
+
+
+def synthesize(
+    product: Product, precision: float = DEFAULT_PRECISION, progress: Progress | None = None
+) -> SynthesisResult:
+    """Robust strategy maximising the worst-case probability of satisfying φ, and its bounds p̌ ≤ p̂."""
+    if not (isinstance(precision, (int, float)) and 0 < precision < 1):
+        raise ConfigError(f"The precision of synthesis must be a number in (0, 1). Got {precision!r} instead.")
+    say = progress or (lambda _msg: None)
+    t0 = time.perf_counter()
+    product, n_lumped = lump_zero_lower_bounds(product)
+    if n_lumped:
+        warnings.warn(
+            f"{n_lumped} rows of the product have zero lower bounds; their [0, u] entries were lumped into "
+            "'truncated' (sound for both bounds, but looser)",
+            stacklevel=2,
+        )
+    labels = _labels(product)
+    say(f"building Storm model: {product.n_states} states, {product.n_rows} choices, "
+        f"{product.n_transitions} transitions")
+    model = build_storm_model(product.row_group, product.row_ptr, product.col, product.lo, product.hi, labels)
+    t1 = time.perf_counter()
+    say("robust Pmax [F accept] with scheduler")
+    env = _environment(precision)
+    result = _check(model, 'Pmax=? [F "accept"]', "ROBUST", env, scheduler=True)
+    rows = _scheduler_rows(result.get_scheduler(), product.row_group)
+    strategy = product.row_action[rows].copy()
+    t2 = time.perf_counter()
+    say("p_lo: strategy fixed, intervals minimise P(F accept)")
+    # the strategy's interval DTMC, made by Storm itself (keeps state indices; ~50x faster than rebuilding)
+    induced = model.apply_scheduler(result.get_scheduler().to_value_type(_stormpy().Interval), False)
+    p_lo = np.asarray(_check(induced, 'Pmin=? [F "accept"]', "MINIMIZE", env).get_value_vector())
+    t3 = time.perf_counter()
+    say("p_hi: strategy fixed, 1 - min P(F fail)")
+    p_hi = 1.0 - np.asarray(_check(induced, 'Pmin=? [F "fail"]', "MINIMIZE", env).get_value_vector())
+    t4 = time.perf_counter()
+    if np.any(p_lo > p_hi + precision):
+        s = int(np.argmax(p_lo - p_hi))
+        raise ToolError(f"Storm's bounds are inconsistent at product state {s}: p_lo {p_lo[s]} > p_hi {p_hi[s]}")
+    p_lo = np.clip(p_lo, 0.0, 1.0)
+    p_hi = np.clip(np.maximum(p_hi, p_lo), 0.0, 1.0)  # p_hi ≥ p_lo within precision; never report a gap < 0
+    strategy[strategy == SINK_ACTION] = -1
+    init = product.initial_state_of_cell
+    return SynthesisResult(
+        strategy=strategy,
+        p_lo=p_lo,
+        p_hi=p_hi,
+        cell_action=strategy[init],
+        cell_p_lo=p_lo[init],
+        cell_p_hi=p_hi[init],
+        pair_cell=product.pair_cell,
+        pair_dfa=product.pair_dfa,
+        n_cells=product.n_cells,
+        n_dfa_states=product.n_dfa_states,
+        action_names=product.action_names,
+        precision=float(precision),
+        n_lumped_rows=n_lumped,
+        timings=SynthesisTimings(t1 - t0, t2 - t1, t3 - t2, t4 - t3, t4 - t0),
+    )
+
+
+def check_imdp(
+    imdp: IMDP, formula: str, precision: float = DEFAULT_PRECISION, timeout_s: float = 30.0
+) -> SynthesisResult:
+    """Glue for ``dkl2prism check``: formula over the IMDP's own labels → DFA → product → synthesis."""
+    dfa = ltlf_to_dfa(formula, imdp.propositions, timeout_s=timeout_s)
+    return synthesize(build_product(imdp, dfa), precision=precision)

@@ -1,0 +1,370 @@
+"""The IMDP abstraction builder: every row brackets the true transition masses, truncation is sound."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from scipy import stats
+
+from dkl2prism.abstraction import (
+    LUMP_EPSILON,
+    OUTSIDE,
+    TRUNCATED,
+    assemble_imdp,
+    build_abstraction,
+    build_imdp,
+    build_rows,
+    rebuild_after_split,
+)
+from dkl2prism.abstraction.builder import _make_room, _room
+from dkl2prism.bounds.transitions import TINY
+from dkl2prism.errors import ImdpError
+from dkl2prism.imdp import IMDP, SINK_ACTION
+from dkl2prism.partition import Partition, grid_partition
+from dkl2prism.systems import Box
+
+
+Boxes = tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]  # mean_lo, mean_hi, var_lo, var_hi
+
+
+def sub(boxes: Boxes, idx: np.ndarray | slice) -> Boxes:
+    """The boxes of a subset (or re-indexing) of the cells."""
+    return (boxes[0][:, idx], boxes[1][:, idx], boxes[2][:, idx], boxes[3][:, idx])
+
+
+def mass_1d(a: np.ndarray, b: np.ndarray, m: np.ndarray, s: np.ndarray) -> np.ndarray:
+    al, be = (a - m) / s, (b - m) / s
+    right = stats.norm.sf(al) - stats.norm.sf(be)
+    left = stats.norm.cdf(be) - stats.norm.cdf(al)
+    mid = 1.0 - stats.norm.cdf(al) - stats.norm.sf(be)
+    return np.where(al >= 0, right, np.where(be <= 0, left, mid))
+
+
+def true_masses(partition: Partition, m: np.ndarray, s: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """For K sampled (m, s) (each (K, n)): the mass of every cell (K, N) and of leaving X (K,)."""
+    p = np.ones((m.shape[0], partition.n_cells))
+    o = np.zeros(m.shape[0])
+    X = partition.state_space
+    for d in range(partition.dim):
+        p *= mass_1d(partition.lower[None, :, d], partition.upper[None, :, d], m[:, d, None], s[:, d, None])
+        al, be = (X.lower[d] - m[:, d]) / s[:, d], (X.upper[d] - m[:, d]) / s[:, d]
+        with np.errstate(divide="ignore"):
+            o += np.log1p(-(stats.norm.cdf(al) + stats.norm.sf(be)))
+    return p, -np.expm1(o)
+
+
+def made_up_boxes(
+    partition: Partition, n_actions: int, rng: np.random.Generator, var_scale: float = 1e-3
+) -> Boxes:
+    """Mean boxes around a smooth made-up map of the cell centres, random widths; random variance boxes."""
+    c = partition.centers
+    n = partition.dim
+    mean_lo = np.empty((n_actions, partition.n_cells, n))
+    for a in range(n_actions):
+        shift = 0.3 * np.cos(np.arange(n) + a)
+        f = c + shift + 0.1 * np.sin(c[:, ::-1] * (a + 1))
+        mean_lo[a] = f - rng.uniform(0, 0.08, f.shape)
+    mean_hi = mean_lo + rng.uniform(0, 0.15, mean_lo.shape)
+    mean_hi[:, ::7] = mean_lo[:, ::7]  # some point boxes
+    var_lo = var_scale * rng.uniform(0.0, 2.0, mean_lo.shape)
+    var_hi = var_lo * rng.uniform(1.0, 4.0, mean_lo.shape) + var_scale * rng.uniform(0, 1, mean_lo.shape)
+    return mean_lo, mean_hi, var_lo, var_hi
+
+
+def sample_row_boxes(
+    boxes: Boxes, a: int, q: int, noise: np.ndarray, K: int, rng: np.random.Generator
+) -> tuple[np.ndarray, np.ndarray]:
+    mean_lo, mean_hi, var_lo, var_hi = (t[a, q] for t in boxes)
+    n = mean_lo.shape[0]
+    u = rng.uniform(size=(K, n))
+    w = rng.uniform(size=(K, n))
+    corners = np.array([[0, 0], [0, 1], [1, 0], [1, 1]], dtype=float)
+    u[:4], w[:4] = corners[:, :1], corners[:, 1:]  # the corners in every dimension
+    m = mean_lo + u * (mean_hi - mean_lo)
+    s = np.sqrt(var_lo + w * (var_hi - var_lo) + noise)
+    return m, s
+
+
+def assert_rows_sound(
+    imdp: IMDP,
+    partition: Partition,
+    boxes: Boxes,
+    noise: np.ndarray,
+    K: int,
+    rng: np.random.Generator,
+) -> dict[str, int]:
+    """Every sampled true distribution lies in its row (kept cells, outside) or maps into it (the lump)."""
+    N = partition.n_cells
+    A = boxes[0].shape[0]
+    stats_ = {"rows": 0, "lumps": 0, "dropped_cells": 0}
+    for q in range(N):
+        for a in range(A):
+            r = q * A + a
+            e0, e1 = imdp.row_ptr[r], imdp.row_ptr[r + 1]
+            col, lo, hi = imdp.col[e0:e1], imdp.lo[e0:e1], imdp.hi[e0:e1]
+            assert imdp.row_action[r] == a
+            m, s = sample_row_boxes(boxes, a, q, noise, K, rng)
+            p, p_out = true_masses(partition, m, s)
+            np.testing.assert_allclose(p.sum(axis=1) + p_out, 1.0, atol=1e-12)
+            kept = col < N
+            pk = p[:, col[kept]]
+            below = (lo[kept] == TINY) & (pk < TINY)  # the deliberate rounding up
+            assert np.all((pk >= lo[kept]) | below), f"row {r}: a true mass below its lower bound"
+            assert np.all(pk <= hi[kept]), f"row {r}: a true mass above its upper bound"
+            io = int(np.flatnonzero(col == N)[0])
+            assert np.all((p_out >= lo[io]) | ((lo[io] == TINY) & (p_out < TINY)))
+            assert np.all(p_out <= hi[io])
+            dropped_cells = np.setdiff1d(np.arange(N), col[kept])
+            p_drop = p[:, dropped_cells].sum(axis=1)
+            if col[-1] == N + 1:
+                stats_["lumps"] += 1
+                delta, lump_hi = lo[-1], hi[-1]
+                assert 0 < delta <= LUMP_EPSILON and lump_hi >= LUMP_EPSILON
+                assert np.all(p_drop <= lump_hi), f"row {r}: dropped mass above the lump's upper bound"
+                # the mapping of storm.md: a shortfall below δ is taken from the kept successors' slack
+                slack = (pk - lo[kept]).clip(min=0).sum(axis=1) + (p_out - lo[io]).clip(min=0)
+                assert np.all(slack >= np.maximum(delta - p_drop, 0))
+            else:
+                assert dropped_cells.size == 0  # no lump: nothing may be dropped
+            stats_["rows"] += 1
+            stats_["dropped_cells"] += int(dropped_cells.size)
+    return stats_
+
+
+def assert_structure(imdp: IMDP, partition: Partition, A: int) -> None:
+    N = partition.n_cells
+    assert imdp.n_states == N + 2 and imdp.n_cells == N
+    assert imdp.special_states == {OUTSIDE: N, TRUNCATED: N + 1}
+    assert np.all(imdp.lo > 0), "Storm refuses zero lower bounds"
+    assert np.all(np.diff(imdp.row_group)[:N] == A)
+    for s in (N, N + 1):  # absorbing special states
+        r = imdp.row_group[s]
+        assert imdp.row_group[s + 1] == r + 1 and imdp.row_action[r] == SINK_ACTION
+        e = imdp.row_ptr[r]
+        assert imdp.row_ptr[r + 1] == e + 1 and imdp.col[e] == s and imdp.lo[e] == imdp.hi[e] == 1.0
+    for p, states in zip(imdp.propositions, imdp.labels):
+        idx = partition.propositions.index(p)
+        np.testing.assert_array_equal(states, np.flatnonzero(partition.label == idx))
+    np.testing.assert_array_equal(imdp.cell_lower, partition.lower)
+    imdp.validate()  # every row admits a distribution
+
+
+@pytest.fixture
+def small_grid() -> Partition:
+    X = Box(np.array([0.0, 0.0]), np.array([1.0, 2.0]))
+    regions: dict[str, tuple[Box, ...]] = {
+        "goal": (Box(np.array([0.5, 1.0]), np.array([1.0, 2.0])),),
+        "bad": (Box(np.array([0.0, 0.0]), np.array([0.25, 0.5])),),
+    }
+    return grid_partition(X, np.array([0.25, 0.25]), regions)
+
+
+def test_small_grid_rows_contain_the_truth(small_grid: Partition) -> None:
+    rng = np.random.default_rng(10)
+    boxes = made_up_boxes(small_grid, 3, rng)
+    noise = np.array([1e-3, 2e-3])
+    ab = build_abstraction(small_grid, *boxes, noise, ["a0", "a1", "a2"])
+    assert_structure(ab.imdp, small_grid, 3)
+    st = assert_rows_sound(ab.imdp, small_grid, boxes, noise, 40, rng)
+    assert st["rows"] == 3 * small_grid.n_cells and st["lumps"] > 0
+    rep = ab.report
+    assert rep.n_transitions == ab.rows.n_transitions == ab.imdp.n_transitions - 2
+    assert rep.n_rows == 3 * small_grid.n_cells and rep.seconds > 0
+    assert rep.max_lump_upper < 1e-6  # the per-step truncation cost stays small
+
+
+def test_high_truncation_lumps_soundly(small_grid: Partition) -> None:
+    rng = np.random.default_rng(11)
+    boxes = made_up_boxes(small_grid, 2, rng, var_scale=1e-2)
+    noise = np.array([1e-2, 1e-2])
+    imdp = build_imdp(small_grid, *boxes, noise, ["a", "b"], truncation=1e-3)
+    assert_structure(imdp, small_grid, 2)
+    st = assert_rows_sound(imdp, small_grid, boxes, noise, 40, rng)
+    assert st["dropped_cells"] > 100  # many successors really were dropped into the lump
+
+
+def test_reach_box_smaller_than_X_bounds_unlisted_cells() -> None:
+    X = Box(np.array([0.0, 0.0]), np.array([4.0, 4.0]))
+    part = grid_partition(X, np.array([0.25, 0.25]), {})
+    rng = np.random.default_rng(12)
+    boxes = made_up_boxes(part, 2, rng, var_scale=2e-4)
+    noise = np.array([1e-4, 1e-4])
+    ab = build_abstraction(part, *boxes, noise, ["a", "b"])
+    assert_structure(ab.imdp, part, 2)
+    assert ab.rows.n_candidates < 0.3 * part.n_cells * 2 * part.n_cells  # sparse enumeration
+    st = assert_rows_sound(ab.imdp, part, boxes, noise, 12, rng)
+    assert st["dropped_cells"] > 0.8 * st["rows"] * (part.n_cells - 30)
+
+
+def test_rows_without_lump_when_nothing_is_dropped() -> None:
+    X = Box(np.array([0.0, 0.0]), np.array([1.0, 1.0]))
+    part = grid_partition(X, np.array([0.5, 0.5]), {})
+    rng = np.random.default_rng(13)
+    boxes = made_up_boxes(part, 2, rng, var_scale=0.1)
+    noise = np.array([0.1, 0.1])
+    imdp = build_imdp(part, *boxes, noise, ["a", "b"], truncation=0.0)
+    assert_structure(imdp, part, 2)
+    assert not np.any(imdp.col[: imdp.row_ptr[part.n_cells * 2]] == part.n_cells + 1)  # no lump entries
+    st = assert_rows_sound(imdp, part, boxes, noise, 60, rng)
+    assert st["lumps"] == 0
+
+
+def test_refined_partition_and_rebuild(small_grid: Partition) -> None:
+    rng = np.random.default_rng(14)
+    A = 2
+    boxes = made_up_boxes(small_grid, A, rng)
+    noise = np.array([1e-3, 1e-3])
+    old = build_rows(small_grid, None, *boxes, noise)
+    split_cells = np.array([5, 6, 17])
+    refined, parent = small_grid.split(split_cells, np.array([0, 1, 0]))
+    refined2, parent2 = refined.split(np.array([refined.n_cells - 1, 0]), np.array([1, 0]))  # quarters too
+    # the new partition's boxes: children inherit (a superset of) the parent's box
+    boxes1 = sub(boxes, parent)
+    new = rebuild_after_split(old, refined, parent, *boxes1, noise)
+    fresh = build_rows(refined, None, *boxes1, noise)
+    imdp = assemble_imdp(refined, new, ["a", "b"])
+    assert_structure(imdp, refined, A)
+    assert_rows_sound(imdp, refined, boxes1, noise, 20, rng)
+    assert_rows_sound(assemble_imdp(refined, fresh, ["a", "b"]), refined, boxes1, noise, 10, rng)
+    # reused rows equal the fresh ones wherever no successor changed (the lump may differ: it is a bound)
+    same = 0
+    for r in range(new.n_rows):
+        a0, a1 = new.row_ptr[r], new.row_ptr[r + 1]
+        b0, b1 = fresh.row_ptr[r], fresh.row_ptr[r + 1]
+        if np.array_equal(new.col[a0:a1], fresh.col[b0:b1]):
+            k = new.col[a0:a1] <= refined.n_cells
+            np.testing.assert_array_equal(new.lo[a0:a1][k], fresh.lo[b0:b1][k])
+            np.testing.assert_array_equal(new.hi[a0:a1][k], fresh.hi[b0:b1][k])
+            same += 1
+    assert same > new.n_rows // 2
+    assert new.n_candidates < fresh.n_candidates  # some rows were reused, not recomputed
+    # a second refinement (cells of three sizes), from the rebuilt block
+    boxes2 = sub(boxes1, parent2)
+    newer = rebuild_after_split(new, refined2, parent2, *boxes2, noise)
+    imdp2 = assemble_imdp(refined2, newer, ["a", "b"])
+    assert_structure(imdp2, refined2, A)
+    assert_rows_sound(imdp2, refined2, boxes2, noise, 15, rng)
+
+
+def test_rebuild_recomputes_rows_whose_box_changed(small_grid: Partition) -> None:
+    rng = np.random.default_rng(15)
+    boxes = made_up_boxes(small_grid, 2, rng)
+    noise = np.array([1e-3, 1e-3])
+    old = build_rows(small_grid, None, *boxes, noise)
+    refined, parent = small_grid.split(np.array([3]), np.array([0]))
+    boxes1 = sub(boxes, parent)
+    boxes1[1][:, 0] += 0.05  # the refiner tightened/changed the box of an unsplit cell (a copy: fancy index)
+    new = rebuild_after_split(old, refined, parent, *boxes1, noise)
+    fresh = build_rows(refined, None, *boxes1, noise)
+    np.testing.assert_array_equal(new.row_ptr[: 2 + 1] - new.row_ptr[0], fresh.row_ptr[: 2 + 1])
+    np.testing.assert_array_equal(new.hi[: new.row_ptr[2]], fresh.hi[: fresh.row_ptr[2]])
+
+
+def test_make_room_lowers_the_largest_lower_bound() -> None:
+    # rows whose stored lower bounds (after rounding) leave no room for the lump's δ
+    rk = np.array([0, 0, 1])
+    lk = np.array([0.75, 0.25, 0.4])
+    out_lo = np.array([TINY, 0.6])
+    cnt = np.array([2, 1])
+    room = _room(np.array([1.0 + TINY, 1.0]), cnt)
+    need = np.array([LUMP_EPSILON, LUMP_EPSILON])
+    bad = room < need
+    assert bad.all()
+    lk2, out2 = _make_room(rk, lk, out_lo, cnt, bad, need - room + need)
+    assert lk2[0] < 0.75 and lk2[1] == 0.25 and out2[1] < 0.6 and lk2[2] == 0.4
+    new_room = _room(np.array([lk2[0] + lk2[1] + out2[0], lk2[2] + out2[1]]), cnt)
+    assert np.all(new_room >= need)
+
+
+def test_build_rows_on_a_subset_matches_the_full_build(small_grid: Partition) -> None:
+    rng = np.random.default_rng(16)
+    boxes = made_up_boxes(small_grid, 2, rng)
+    noise = np.array([1e-3, 1e-3])
+    full = build_rows(small_grid, None, *boxes, noise)
+    cells = np.array([1, 4, 9])
+    part = build_rows(small_grid, cells, *sub(boxes, cells), noise)
+    for i, q in enumerate(cells):
+        for a in range(2):
+            r, rp = q * 2 + a, i * 2 + a
+            sl_f = slice(full.row_ptr[r], full.row_ptr[r + 1])
+            sl_p = slice(part.row_ptr[rp], part.row_ptr[rp + 1])
+            np.testing.assert_array_equal(full.col[sl_f], part.col[sl_p])
+            np.testing.assert_array_equal(full.lo[sl_f], part.lo[sl_p])
+            np.testing.assert_array_equal(full.hi[sl_f], part.hi[sl_p])
+
+
+def test_progress_is_reported(small_grid: Partition) -> None:
+    rng = np.random.default_rng(17)
+    boxes = made_up_boxes(small_grid, 2, rng)
+    calls: list[tuple[int, int]] = []
+    build_imdp(
+        small_grid, *boxes, np.array([1e-3, 1e-3]), ["a", "b"], progress=lambda d, t: calls.append((d, t))
+    )
+    assert calls and calls[-1] == (2 * small_grid.n_cells, 2 * small_grid.n_cells)
+
+
+@pytest.mark.parametrize(
+    "change, words",
+    [
+        (lambda b: (b[0][:, :3], b[1], b[2], b[3]), "shape"),
+        (lambda b: (b[0], b[0] - 1.0, b[2], b[3]), "mean_lo > mean_hi"),
+        (lambda b: (b[0] * np.nan, b[1], b[2], b[3]), "non-finite"),
+        (lambda b: (b[0], b[1], b[2] - 1.0, b[3]), "var_lo"),
+        (lambda b: (b[0], b[1], b[3] + 1.0, b[3]), "var_lo <= var_hi"),
+    ],
+)
+def test_bad_boxes_are_clear_errors(small_grid: Partition, change, words: str) -> None:  # type: ignore[no-untyped-def]
+    rng = np.random.default_rng(18)
+    boxes = change(made_up_boxes(small_grid, 2, rng))
+    with pytest.raises(ImdpError, match=words):
+        build_imdp(small_grid, *boxes, np.array([1e-3, 1e-3]), ["a", "b"])
+
+
+def test_bad_settings_are_clear_errors(small_grid: Partition) -> None:
+    rng = np.random.default_rng(19)
+    boxes = made_up_boxes(small_grid, 2, rng)
+    with pytest.raises(ImdpError, match="noise_var"):
+        build_imdp(small_grid, *boxes, np.array([1e-3, 0.0]), ["a", "b"])
+    with pytest.raises(ImdpError, match="truncation"):
+        build_imdp(small_grid, *boxes, np.array([1e-3, 1e-3]), ["a", "b"], truncation=1.5)
+    with pytest.raises(ImdpError, match="action names"):
+        build_imdp(small_grid, *boxes, np.array([1e-3, 1e-3]), ["a"])
+    with pytest.raises(ImdpError, match="ascending"):
+        build_rows(small_grid, np.array([3, 1]), *sub(boxes, slice(0, 2)), np.array([1e-3, 1e-3]))
+
+
+def test_cell_order_does_not_matter(small_grid: Partition) -> None:
+    # the same grid with its cells permuted takes the general (gather) path instead of the dense one
+    rng = np.random.default_rng(20)
+    boxes = made_up_boxes(small_grid, 2, rng)
+    noise = np.array([1e-3, 1e-3])
+    N = small_grid.n_cells
+    perm = rng.permutation(N)
+    shuffled = Partition(
+        state_space=small_grid.state_space,
+        grid_step=small_grid.grid_step,
+        grid_shape=small_grid.grid_shape,
+        lower=small_grid.lower[perm],
+        upper=small_grid.upper[perm],
+        grid_cell=small_grid.grid_cell[perm],
+        label=small_grid.label[perm],
+        propositions=small_grid.propositions,
+    )
+    plain = build_rows(small_grid, None, *boxes, noise)
+    mixed = build_rows(shuffled, None, *sub(boxes, perm), noise)
+    new_of_old = np.empty(N + 2, dtype=np.int64)
+    new_of_old[perm] = np.arange(N)
+    new_of_old[N:] = [N, N + 1]
+    for q in range(N):
+        for a in range(2):
+            r, rm = perm[q] * 2 + a, q * 2 + a
+            sp = slice(plain.row_ptr[r], plain.row_ptr[r + 1])
+            sm = slice(mixed.row_ptr[rm], mixed.row_ptr[rm + 1])
+            col_p = new_of_old[plain.col[sp]]
+            o = np.argsort(col_p)
+            np.testing.assert_array_equal(col_p[o], mixed.col[sm])
+            lo_p, hi_p = plain.lo[sp][o], plain.hi[sp][o]
+            lump = mixed.col[sm] == N + 1
+            np.testing.assert_array_equal(lo_p[~lump], mixed.lo[sm][~lump])
+            np.testing.assert_array_equal(hi_p[~lump], mixed.hi[sm][~lump])
+            np.testing.assert_allclose(hi_p[lump], mixed.hi[sm][lump], rtol=1e-12)

@@ -1,0 +1,294 @@
+"""Storm synthesis (strategy, p̌, p̂), the zero-lower-bound transformation and the reference value iteration."""
+
+from __future__ import annotations
+
+import shutil
+import time
+import warnings
+
+import numpy as np
+import pytest
+
+from dkl2prism.errors import ConfigError, ToolError
+from dkl2prism.imdp import IMDP, SINK_ACTION
+from dkl2prism.spec import build_product, ltlf_to_dfa
+from dkl2prism.spec.product import Product
+from dkl2prism.synthesis import check_imdp, evaluate_strategy, lump_zero_lower_bounds, synthesize
+from dkl2prism.synthesis.reference import reachability, resolve_rows
+from dkl2prism.synthesis.storm import _strategy_rows, build_storm_model, check_reachability
+
+needs_mona = pytest.mark.skipif(shutil.which("mona") is None, reason="mona is not installed")
+
+
+def imdp_from_rows(rows, n_cells, props, special=None):
+    """IMDP from {state: {action: {succ: (lo, hi)}}}; states without rows are absorbing."""
+    special = special or {}
+    n_states = n_cells + len(special)
+    actions = sorted({a for acts in rows.values() for a in acts})
+    row_group, row_action, row_ptr, col, lo, hi = [0], [], [0], [], [], []
+    for s in range(n_states):
+        acts = rows.get(s)
+        items = sorted(acts.items(), key=lambda kv: actions.index(kv[0])) if acts else [(None, {s: (1.0, 1.0)})]
+        for a, succ in items:
+            row_action.append(SINK_ACTION if a is None else actions.index(a))
+            for t in sorted(succ):
+                col.append(t)
+                lo.append(succ[t][0])
+                hi.append(succ[t][1])
+            row_ptr.append(len(col))
+        row_group.append(len(row_action))
+    names = sorted(props)
+    return IMDP(
+        n_states=n_states, action_names=tuple(actions), row_group=np.array(row_group), row_action=np.array(row_action),
+        row_ptr=np.array(row_ptr), col=np.array(col), lo=np.array(lo), hi=np.array(hi),
+        propositions=tuple(names), labels=tuple(np.array(sorted(props[p]), dtype=np.int64) for p in names),
+        n_cells=n_cells, special_states=special,
+    )
+
+
+def random_imdp(n_cells, n_actions, n_succ, seed, zero_frac=0.0, width=0.5, props=("a", "b", "c")):
+    """Vectorised random IMDP: each row has n_succ successors near its cell plus "outside"; intervals
+    bracket a random distribution p: lo = p(1 − w·U), hi = min(1, p(1 + w·U) + 1e-3); a share of the
+    lower bounds can be set to 0."""
+    rng = np.random.default_rng(seed)
+    outside, truncated = n_cells, n_cells + 1
+    n_rows = n_cells * n_actions
+    base = np.repeat(np.arange(n_cells), n_actions)
+    near = np.clip(base[:, None] + rng.integers(-3 * n_succ, 3 * n_succ, size=(n_rows, n_succ - 1)), 0, n_cells - 1)
+    succ = np.sort(np.concatenate([near, np.full((n_rows, 1), outside)], axis=1), axis=1)
+    dup = np.zeros(succ.shape, dtype=bool)
+    dup[:, 1:] = succ[:, 1:] == succ[:, :-1]
+    p = rng.dirichlet(np.ones(n_succ), size=n_rows)
+    p[dup] = 0.0
+    p /= p.sum(axis=1, keepdims=True)
+    lo = p * (1 - width * rng.random(p.shape))
+    hi = np.minimum(1.0, p * (1 + width * rng.random(p.shape)) + 1e-3)
+    if zero_frac:
+        lo[rng.random(p.shape) < zero_frac] = 0.0
+    keep = ~dup
+    row_ptr = np.concatenate([[0], np.cumsum(keep.sum(axis=1))])
+    row_ptr = np.concatenate([row_ptr, row_ptr[-1] + np.array([1, 2])])
+    labels = tuple(np.sort(rng.choice(n_cells, size=max(1, n_cells // 12), replace=False)) for _ in props)
+    return IMDP(
+        n_states=n_cells + 2, action_names=tuple(f"u{i}" for i in range(n_actions)),
+        row_group=np.concatenate([np.arange(0, n_rows + 1, n_actions), [n_rows + 1, n_rows + 2]]),
+        row_action=np.concatenate([np.tile(np.arange(n_actions), n_cells), [SINK_ACTION, SINK_ACTION]]),
+        row_ptr=row_ptr, col=np.concatenate([succ[keep], [outside, truncated]]),
+        lo=np.concatenate([lo[keep], [1.0, 1.0]]), hi=np.concatenate([hi[keep], [1.0, 1.0]]),
+        propositions=props, labels=labels, n_cells=n_cells,
+        special_states={"outside": outside, "truncated": truncated},
+    )
+
+
+def storm_md_example():
+    """storm.md: from cell 0, self-loop [0.9, 0.95], fail (cell 1, b) [0.02, 0.05], goal (cell 2, a) [0.03, 0.08].
+    P(F goal) = g / (g + f): max 0.08 / 0.10 = 0.8, min 0.03 / 0.08 = 0.375."""
+    rows = {0: {"go": {0: (0.9, 0.95), 1: (0.02, 0.05), 2: (0.03, 0.08)}}}
+    return imdp_from_rows(rows, 3, {"a": [2], "b": [1]})
+
+
+def line_world():
+    """Cells 0 (c) – 1 – 2 (a), "outside" = 3, "truncated" = 4 (as in test_spec)."""
+    rows = {
+        0: {"left": {3: (0.5, 0.6), 0: (0.4, 0.5)}, "right": {1: (0.7, 0.8), 0: (0.1, 0.2), 4: (0.05, 0.1)}},
+        1: {"left": {0: (0.6, 0.9), 1: (0.1, 0.4)}, "right": {2: (0.6, 0.85), 1: (0.1, 0.4), 3: (0.05, 0.1)}},
+        2: {"left": {1: (1.0, 1.0)}, "right": {3: (0.3, 0.3), 2: (0.7, 0.7)}},
+    }
+    return imdp_from_rows(rows, 3, {"a": [2], "c": [0]}, {"outside": 3, "truncated": 4})
+
+
+# -- reference value iteration ----------------------------------------------------------------------------
+
+
+def test_o_maximisation_one_row_by_hand():
+    one = Product(
+        n_states=3, action_names=("u",), row_group=np.array([0, 1, 2, 3]), row_action=np.array([0, -1, -1]),
+        row_ptr=np.array([0, 3, 4, 5]), col=np.array([0, 1, 2, 1, 2]), lo=np.array([0.1, 0.2, 0.3, 1, 1]),
+        hi=np.array([0.5, 0.5, 0.5, 1, 1]), pair_cell=np.zeros(3, int), pair_dfa=np.zeros(3, int),
+        initial_state_of_cell=np.array([0]), n_cells=1, n_dfa_states=1, dfa_propositions=(),
+    )
+    v = np.array([0.0, 0.5, 1.0])
+    # min: the remaining 0.4 goes to the value-0 successor (cap 0.4): 0.5·0 + 0.2·0.5 + 0.3·1 = 0.4
+    assert resolve_rows(one, v, "min")[0] == pytest.approx(0.4)
+    # max: 0.2 to the value-1 successor (its cap), 0.2 to the value-0.5 one: 0.1·0 + 0.4·0.5 + 0.5·1 = 0.7
+    assert resolve_rows(one, v, "max")[0] == pytest.approx(0.7)
+
+
+def test_reference_on_storm_md_example():
+    imdp = storm_md_example()
+    assert reachability(imdp, [2], nature="max").values[0] == pytest.approx(0.8, abs=1e-8)
+    assert reachability(imdp, [2], nature="min").values[0] == pytest.approx(0.375, abs=1e-8)
+
+
+# -- Storm: hand-checked values ---------------------------------------------------------------------------
+
+
+@needs_mona
+@pytest.mark.parametrize("precision", [1e-6, 1e-2])
+def test_storm_md_example_bounds_are_sound_at_any_precision(precision):
+    imdp = storm_md_example()
+    result = check_imdp(imdp, "G(!b) & F(a)", precision=precision)
+    lo, hi = result.cell_p_lo[0], result.cell_p_hi[0]
+    # p̌ approaches 0.375 from below, p̂ = 1 − min P(F fail) approaches 0.8 from above: sound when stopped early
+    assert lo <= 0.375 + 1e-12 and hi >= 0.8 - 1e-12
+    if precision == 1e-6:
+        assert lo == pytest.approx(0.375, abs=2e-5) and hi == pytest.approx(0.8, abs=2e-5)
+    assert result.cell_p_lo[1] == 0 and result.cell_p_hi[1] == 0  # starts in b
+    assert result.cell_p_lo[2] == 1 and result.cell_p_hi[2] == 1  # starts in a
+    assert result.cell_action.tolist() == [0, -1, -1]
+
+
+def test_storm_maximize_is_below_the_truth_and_refuses_zero_lower_bounds():
+    imdp = storm_md_example()
+    labels = {"goal": np.array([2]), "fail": np.array([1])}
+    model = build_storm_model(imdp.row_group, imdp.row_ptr, imdp.col, imdp.lo, imdp.hi, labels)
+    v, _ = check_reachability(model, "goal", "MAXIMIZE", precision=1e-2)
+    assert v[0] < 0.8  # storm.md: Storm's MAXIMIZE P(F goal) is an under-approximation, not an upper bound
+    lo = imdp.lo.copy()
+    lo[1] = 0.0
+    zero = build_storm_model(imdp.row_group, imdp.row_ptr, imdp.col, lo, imdp.hi, labels)
+    with pytest.raises(ToolError, match="graph-preservation"):
+        check_reachability(zero, "goal", "ROBUST")
+
+
+@needs_mona
+def test_line_world_values_by_hand():
+    result = check_imdp(line_world(), "F(a) & F(c)")
+    right, left = 1, 0  # actions sorted: left, right
+    assert result.cell_action.tolist() == [right, right, left]
+    # p̌: cell 0 → 0.7·(6/7)/0.8 = 0.75; cell 1 → 0.6/(0.6+0.1) = 6/7; cell 2 → 1
+    np.testing.assert_allclose(result.cell_p_lo, [0.75, 6 / 7, 1.0], atol=2e-5)
+    # p̂: cell 0 → (0.1 + 0.7·17/18)/0.8 = 137/144 (truncated counts as success); cell 1 → 0.85/0.9 = 17/18
+    np.testing.assert_allclose(result.cell_p_hi, [137 / 144, 17 / 18, 1.0], atol=2e-5)
+    assert np.all(result.cell_p_lo <= np.array([0.75, 6 / 7, 1.0]) + 1e-12)
+    assert np.all(result.cell_p_hi >= np.array([137 / 144, 17 / 18, 1.0]) - 1e-12)
+    table = result.strategy_table()
+    assert table.shape == (3, result.n_dfa_states)
+    assert (table >= 0).sum() == 5  # the five reachable pairs
+    for s in np.flatnonzero(result.pair_cell >= 0):
+        assert table[result.pair_cell[s], result.pair_dfa[s]] == result.strategy[s]
+    assert result.strategy[:4].tolist() == [-1, -1, -1, -1]
+    assert result.timings.total_s >= result.timings.strategy_s >= 0
+
+
+# -- Storm against the reference on random models --------------------------------------------------------
+
+
+def _reference_bounds(product, strategy):
+    """Reference p̌ (nature min, P(F accept)) and p̂ (nature max, P(F accept or truncated)) of a strategy on
+    the product as given (zero lower bounds allowed), plus 1 − min P(F fail)."""
+    rows = _strategy_rows(product, strategy)
+    p_lo = reachability(product, [product.accept], nature="min", strategy_rows=rows).values
+    p_hi = reachability(product, [product.accept, product.truncated], nature="max", strategy_rows=rows).values
+    no_fail = 1 - reachability(product, product.fail_states, nature="min", strategy_rows=rows).values
+    return p_lo, p_hi, no_fail
+
+
+@needs_mona
+@pytest.mark.parametrize("seed", [0, 1, 2, 3])
+def test_storm_agrees_with_reference_on_random_products(seed):
+    imdp = random_imdp(150, 3, 8, seed)
+    product = build_product(imdp, ltlf_to_dfa("G(!b) & F(a) & F(c)", imdp.propositions))
+    result = synthesize(product, precision=1e-8)
+    opt = reachability(product, [product.accept])  # robust max-min optimum
+    ref_lo, ref_hi, ref_no_fail = _reference_bounds(product, result.strategy)
+    # Storm's strategy is optimal (to precision) and its p̌ is a lower bound that matches the reference
+    np.testing.assert_allclose(result.p_lo, opt.values, atol=1e-5)
+    np.testing.assert_allclose(result.p_lo, ref_lo, atol=1e-5)
+    assert np.all(result.p_lo <= ref_lo + 1e-9)
+    # p̂ = 1 − min P(F fail) ≥ max P(F accept ∪ truncated), and matches its reference
+    np.testing.assert_allclose(result.p_hi, ref_no_fail, atol=1e-5)
+    assert np.all(result.p_hi >= ref_hi - 1e-9)
+    assert np.all(result.p_lo <= result.p_hi)
+    ev_lo, ev_hi = evaluate_strategy(product, result.strategy, precision=1e-8)
+    np.testing.assert_allclose(ev_lo, result.p_lo, atol=1e-9)
+    np.testing.assert_allclose(ev_hi, result.p_hi, atol=1e-9)
+
+
+@needs_mona
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_zero_lower_bounds_refused_then_lumped_and_bracket_the_reference(seed):
+    imdp = random_imdp(120, 3, 8, seed, zero_frac=0.3)
+    product = build_product(imdp, ltlf_to_dfa("G(!b) & F(a)", imdp.propositions))
+    assert np.any(product.lo == 0)
+    labels = {"accept": np.array([product.accept])}
+    raw = build_storm_model(product.row_group, product.row_ptr, product.col, product.lo, product.hi, labels)
+    with pytest.raises(ToolError, match="graph-preservation"):
+        check_reachability(raw, "accept", "ROBUST")
+    lumped, n_rows = lump_zero_lower_bounds(product)
+    assert n_rows > 0 and np.all(lumped.lo > 0)
+    lumped.as_imdp().validate()
+    model = build_storm_model(lumped.row_group, lumped.row_ptr, lumped.col, lumped.lo, lumped.hi, labels)
+    storm_opt, _ = check_reachability(model, "accept", "ROBUST")
+    ref_opt = reachability(product, [product.accept]).values
+    assert np.all(storm_opt <= ref_opt + 1e-9)  # the transformation only takes value away from p̌
+    with pytest.warns(UserWarning, match="zero lower bounds"):
+        result = synthesize(product)
+    assert result.n_lumped_rows == n_rows
+    ref_lo, ref_hi, _ = _reference_bounds(product, result.strategy)  # on the UNtransformed model
+    assert np.all(result.p_lo <= ref_lo + 1e-9)
+    assert np.all(result.p_hi >= ref_hi - 1e-9)
+    # the cost of lumping is small here: δ = 1e-12 per step, and lumped mass ≤ Σ u of the zero entries
+    assert np.mean(ref_lo - result.p_lo) < 0.2
+
+
+def test_lumping_one_row_by_hand():
+    # row: [0, 0.3] to 4, [0.5, 0.9] to 5, [0, 0.2] to 6 → kept [0.5, 0.9] to 5, [1e-12, 0.5] to truncated
+    product = Product(
+        n_states=7, action_names=("u",), row_group=np.arange(8), row_action=np.array([-1] * 4 + [0, -1, -1]),
+        row_ptr=np.array([0, 1, 2, 3, 4, 7, 8, 9]), col=np.array([0, 1, 2, 3, 4, 5, 6, 5, 6]),
+        lo=np.array([1, 1, 1, 1, 0.0, 0.5, 0.0, 1, 1]), hi=np.array([1, 1, 1, 1, 0.3, 0.9, 0.2, 1, 1]),
+        pair_cell=np.array([-1] * 4 + [0, 1, 2]), pair_dfa=np.array([-1] * 4 + [0, 0, 0]),
+        initial_state_of_cell=np.array([4, 5, 6]), n_cells=3, n_dfa_states=1, dfa_propositions=(),
+    )
+    lumped, n = lump_zero_lower_bounds(product)
+    assert n == 1
+    r = 4
+    es = slice(lumped.row_ptr[r], lumped.row_ptr[r + 1])
+    assert lumped.col[es].tolist() == [product.truncated, 5]
+    np.testing.assert_allclose(lumped.lo[es], [1e-12, 0.5])
+    np.testing.assert_allclose(lumped.hi[es], [0.5, 0.9])
+    same, n0 = lump_zero_lower_bounds(lumped)
+    assert n0 == 0 and same is lumped
+
+
+def test_lumping_drops_zero_entries_when_lower_bounds_already_sum_to_one():
+    product = Product(
+        n_states=6, action_names=("u",), row_group=np.arange(7), row_action=np.array([-1] * 4 + [0, -1]),
+        row_ptr=np.array([0, 1, 2, 3, 4, 6, 7]), col=np.array([0, 1, 2, 3, 0, 5, 5]),
+        lo=np.array([1, 1, 1, 1, 1.0, 0.0, 1]), hi=np.array([1, 1, 1, 1, 1.0, 0.4, 1]),
+        pair_cell=np.array([-1] * 4 + [0, 1]), pair_dfa=np.array([-1] * 4 + [0, 0]),
+        initial_state_of_cell=np.array([4, 5]), n_cells=2, n_dfa_states=1, dfa_propositions=(),
+    )
+    lumped, n = lump_zero_lower_bounds(product)
+    assert n == 1
+    assert lumped.col[lumped.row_ptr[4]:lumped.row_ptr[5]].tolist() == [0]
+
+
+@needs_mona
+def test_no_warning_without_zero_lower_bounds_and_precision_checked():
+    imdp = random_imdp(40, 2, 5, 7)
+    product = build_product(imdp, ltlf_to_dfa("G(!b) & F(a)", imdp.propositions))
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        result = synthesize(product, progress=lambda msg: None)
+    assert result.n_lumped_rows == 0
+    for bad in (0, 1.5, -1e-6, "1e-6"):
+        with pytest.raises(ConfigError, match="precision"):
+            synthesize(product, precision=bad)
+
+
+@pytest.mark.slow
+@needs_mona
+def test_dubins_sized_synthesis_timing(capsys):
+    """≈ the Dubins abstraction: 20,000 cells × 7 actions × 30 successors, φ1 and φ2 (printed timings)."""
+    imdp = random_imdp(20_000, 7, 30, 1)
+    for formula in ("G(!b) & F(a)", "G(!b) & F(a) & F(c)"):
+        t = time.perf_counter()
+        product = build_product(imdp, ltlf_to_dfa(formula, imdp.propositions))
+        t_product = time.perf_counter() - t
+        result = synthesize(product, precision=1e-6)
+        assert np.all(result.p_lo <= result.p_hi)
+        with capsys.disabled():
+            print(f"\n{formula}: product {product.n_states} states, {product.n_transitions} transitions, "
+                  f"{t_product:.1f} s; synthesis {result.timings}")
