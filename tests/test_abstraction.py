@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from collections.abc import Callable
+
 import numpy as np
 import pytest
 from scipy import stats
@@ -22,7 +24,6 @@ from dkl2prism.errors import ImdpError
 from dkl2prism.imdp import IMDP, SINK_ACTION
 from dkl2prism.partition import Partition, grid_partition
 from dkl2prism.systems import Box
-
 
 Boxes = tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]  # mean_lo, mean_hi, var_lo, var_hi
 
@@ -296,11 +297,10 @@ def test_build_rows_on_a_subset_matches_the_full_build(small_grid: Partition) ->
 def test_progress_is_reported(small_grid: Partition) -> None:
     rng = np.random.default_rng(17)
     boxes = made_up_boxes(small_grid, 2, rng)
-    calls: list[tuple[int, int]] = []
-    build_imdp(
-        small_grid, *boxes, np.array([1e-3, 1e-3]), ["a", "b"], progress=lambda d, t: calls.append((d, t))
-    )
-    assert calls and calls[-1] == (2 * small_grid.n_cells, 2 * small_grid.n_cells)
+    calls: list[str] = []
+    build_imdp(small_grid, *boxes, np.array([1e-3, 1e-3]), ["a", "b"], progress=calls.append)
+    R = 2 * small_grid.n_cells
+    assert calls and calls[-1] == f"transition rows {R}/{R} (100 %)"
 
 
 @pytest.mark.parametrize(
@@ -313,9 +313,11 @@ def test_progress_is_reported(small_grid: Partition) -> None:
         (lambda b: (b[0], b[1], b[3] + 1.0, b[3]), "var_lo <= var_hi"),
     ],
 )
-def test_bad_boxes_are_clear_errors(small_grid: Partition, change, words: str) -> None:  # type: ignore[no-untyped-def]
+def test_bad_boxes_are_clear_errors(
+    small_grid: Partition, change: Callable[[Boxes], Boxes], words: str
+) -> None:
     rng = np.random.default_rng(18)
-    boxes = change(made_up_boxes(small_grid, 2, rng))
+    boxes: Boxes = change(made_up_boxes(small_grid, 2, rng))
     with pytest.raises(ImdpError, match=words):
         build_imdp(small_grid, *boxes, np.array([1e-3, 1e-3]), ["a", "b"])
 
@@ -368,3 +370,70 @@ def test_cell_order_does_not_matter(small_grid: Partition) -> None:
             np.testing.assert_array_equal(lo_p[~lump], mixed.lo[sm][~lump])
             np.testing.assert_array_equal(hi_p[~lump], mixed.hi[sm][~lump])
             np.testing.assert_allclose(hi_p[lump], mixed.hi[sm][lump], rtol=1e-12)
+
+
+@pytest.mark.parametrize("n, cells_per_dim, K", [(1, 12, 60), (3, 6, 8), (5, 3, 4)])
+def test_other_dimensions(n: int, cells_per_dim: int, K: int) -> None:
+    X = Box(-np.ones(n), np.ones(n))
+    part = grid_partition(X, np.full(n, 2.0 / cells_per_dim), {})
+    rng = np.random.default_rng(21 + n)
+    boxes = made_up_boxes(part, 2, rng, var_scale=3e-3)
+    noise = np.full(n, 1e-3)
+    imdp = build_imdp(part, *boxes, noise, ["a", "b"])
+    assert_structure(imdp, part, 2)
+    st = assert_rows_sound(imdp, part, boxes, noise, K, rng)
+    assert st["rows"] == 2 * part.n_cells
+
+
+@pytest.mark.slow
+def test_dubins_like_grid_sampled_rows() -> None:
+    # a 3-D grid of the Dubins car's shape (true dynamics at the corners as the mean box), sampled rows
+    X = Box(np.array([0.0, 0.0, -0.5]), np.array([4.0, 2.0, 0.5]))
+    part = grid_partition(X, np.array([0.25, 0.25, 0.1]), {})
+    phis = (-0.3, 0.0, 0.3)
+    N, n = part.n_cells, 3
+    mean_lo = np.full((3, N, n), np.inf)
+    mean_hi = np.full((3, N, n), -np.inf)
+    for corner in np.ndindex(2, 2, 2):
+        x = np.where(np.array(corner, dtype=bool), part.upper, part.lower)
+        for a, phi in enumerate(phis):
+            f = np.stack(
+                [x[:, 0] + np.cos(x[:, 2]), x[:, 1] + np.sin(x[:, 2]), x[:, 2] + (phi - x[:, 2]) * 0.5], 1
+            )
+            mean_lo[a] = np.minimum(mean_lo[a], f - 0.01)
+            mean_hi[a] = np.maximum(mean_hi[a], f + 0.01)
+    var_lo = np.full_like(mean_lo, 1e-5)
+    var_hi = np.full_like(mean_lo, 4e-4)
+    noise = np.full(3, 1e-4)
+    boxes = (mean_lo, mean_hi, var_lo, var_hi)
+    imdp = build_imdp(part, *boxes, noise, [f"phi={p}" for p in phis])
+    assert_structure(imdp, part, 3)
+    assert_rows_sound(imdp, part, boxes, noise, 6, np.random.default_rng(30))
+
+
+def test_hand_checked_two_cell_row() -> None:
+    mpmath = pytest.importorskip("mpmath")
+    mpmath.mp.dps = 40
+
+    def h(a: float, b: float, m: float, s: float) -> float:
+        return float(mpmath.ncdf((b - m) / mpmath.mpf(s)) - mpmath.ncdf((a - m) / mpmath.mpf(s)))
+
+    part = grid_partition(Box(np.array([0.0]), np.array([2.0])), np.array([1.0]), {})
+    one = np.ones((1, 2, 1))
+    # cell 0: mean box [0.4, 0.6], posterior variance [0.01, 0.04], noise 0.01 → s ∈ [√0.02, √0.05]
+    imdp = build_imdp(part, 0.4 * one, 0.6 * one, 0.01 * one, 0.04 * one, np.array([0.01]), ["u"])
+    s_lo, s_hi = np.sqrt(0.02), np.sqrt(0.05)
+    e0, e1 = imdp.row_ptr[0], imdp.row_ptr[1]
+    np.testing.assert_array_equal(imdp.col[e0:e1], [0, 1, 2])  # both cells, outside; nothing dropped
+    lo, hi = imdp.lo[e0:e1], imdp.hi[e0:e1]
+    # successor [0, 1]: c = 0.5 inside the mean box → max at m = 0.5, s_lo; min at a mean-box end, s_hi
+    want = [
+        (h(0, 1, 0.4, s_hi), h(0, 1, 0.5, s_lo)),
+        # successor [1, 2]: m_near = 0.6 outside, s* = 0.848 > s_hi → max at s_hi; min at m = 0.4, s_lo
+        (h(1, 2, 0.4, s_lo), h(1, 2, 0.6, s_hi)),
+        # outside: 1 − max T(X) (m = 0.6 nearest c = 1, inside X → s_lo), 1 − min T(X) (m = 0.4, s_hi)
+        (1 - h(0, 2, 0.6, s_lo), 1 - h(0, 2, 0.4, s_hi)),
+    ]
+    for (l_, u_), lo_, hi_ in zip(want, lo, hi):
+        assert lo_ <= l_ and hi_ >= u_
+        assert l_ - lo_ < 1e-10 * l_ and hi_ - u_ < 1e-10 * u_

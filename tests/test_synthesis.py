@@ -9,7 +9,7 @@ import warnings
 import numpy as np
 import pytest
 
-from dkl2prism.errors import ConfigError, ToolError
+from dkl2prism.errors import ConfigError, ImdpError, ToolError
 from dkl2prism.imdp import IMDP, SINK_ACTION
 from dkl2prism.spec import build_product, ltlf_to_dfa
 from dkl2prism.spec.product import Product
@@ -287,8 +287,91 @@ def test_dubins_sized_synthesis_timing(capsys):
         t = time.perf_counter()
         product = build_product(imdp, ltlf_to_dfa(formula, imdp.propositions))
         t_product = time.perf_counter() - t
-        result = synthesize(product, precision=1e-6)
+        result = synthesize(product, precision=1e-6, builder="umb")
         assert np.all(result.p_lo <= result.p_hi)
         with capsys.disabled():
             print(f"\n{formula}: product {product.n_states} states, {product.n_transitions} transitions, "
                   f"{t_product:.1f} s; synthesis {result.timings}")
+
+
+@needs_mona
+def test_umb_builder_gives_the_same_model_and_results():
+    imdp = random_imdp(100, 3, 8, 11)
+    product = build_product(imdp, ltlf_to_dfa("G(!b) & F(a) & F(c)", imdp.propositions))
+    mem = synthesize(product, builder="memory")
+    umb = synthesize(product, builder="umb")
+    np.testing.assert_array_equal(mem.strategy, umb.strategy)
+    np.testing.assert_array_equal(mem.p_lo, umb.p_lo)
+    np.testing.assert_array_equal(mem.p_hi, umb.p_hi)
+    with pytest.raises(ConfigError, match="builder"):
+        synthesize(product, builder="drn")  # type: ignore[arg-type]
+
+
+@needs_mona
+@pytest.mark.parametrize("builder", ["memory", "umb"])
+def test_bounds_stay_sound_when_value_iteration_stops_early(builder):
+    imdp = random_imdp(150, 3, 8, 5, width=0.8)
+    product = build_product(imdp, ltlf_to_dfa("G(!b) & F(a) & F(c)", imdp.propositions))
+    coarse = synthesize(product, precision=1e-2, builder=builder)
+    ref_lo, _, ref_no_fail = _reference_bounds(product, coarse.strategy)
+    assert np.all(coarse.p_lo <= ref_lo + 1e-9)
+    assert np.all(coarse.p_hi >= ref_no_fail - 1e-9)
+    assert np.mean(ref_lo - coarse.p_lo) + np.mean(coarse.p_hi - ref_no_fail) > 0  # it did stop early
+
+
+@needs_mona
+def test_dense_tables_for_the_controller():
+    imdp = line_world()
+    dfa = ltlf_to_dfa("F(a) & F(c)", imdp.propositions)
+    product = build_product(imdp, dfa)
+    result = synthesize(product)
+    strategy, p_lo, p_hi = result.dense_tables(product, imdp.n_cells, dfa.n_states)
+    assert strategy.shape == p_lo.shape == p_hi.shape == (3, dfa.n_states)
+    built = strategy >= 0
+    assert built.sum() == 5 and np.all(np.isnan(p_lo[~built])) and np.all(np.isnan(p_hi[~built]))
+    s_c = dfa.step(dfa.initial, {"c"})
+    assert p_lo[0, s_c] == pytest.approx(0.75, abs=2e-5)
+    assert np.all(p_lo[built] <= p_hi[built])
+    with pytest.raises(Exception, match="cells"):
+        result.dense_tables(product, 4, dfa.n_states)
+
+
+def test_low_level_argument_errors():
+    imdp = storm_md_example()
+    model = build_storm_model(imdp.row_group, imdp.row_ptr, imdp.col, imdp.lo, imdp.hi, {"goal": np.array([2])})
+    with pytest.raises(ConfigError, match="resolution mode"):
+        check_reachability(model, "goal", "WORST")
+    with pytest.raises(ConfigError, match="builder"):
+        build_storm_model(imdp.row_group, imdp.row_ptr, imdp.col, imdp.lo, imdp.hi, {}, "file")  # type: ignore[arg-type]
+
+
+@needs_mona
+def test_evaluate_strategy_checks_its_strategy():
+    imdp = line_world()
+    product = build_product(imdp, ltlf_to_dfa("F(a) & F(c)", imdp.propositions))
+    with pytest.raises(ImdpError, match="one action per product state"):
+        evaluate_strategy(product, np.zeros(3, dtype=int))
+    bad = np.full(product.n_states, -1)
+    bad[4] = 7
+    with pytest.raises(ImdpError, match="no row for action 7"):
+        evaluate_strategy(product, bad)
+    # "always left" from every pair: cell 0 then only leaves X or loops, p̌ = p̂ = 0 there
+    left = np.where(product.pair_cell >= 0, 0, -1)
+    p_lo, p_hi = evaluate_strategy(product, left)
+    s0 = product.initial_state_of_cell[0]
+    assert p_lo[s0] == 0 and p_hi[s0] == pytest.approx(0, abs=1e-6)
+
+
+def test_lumped_interval_never_empty_when_the_zero_entries_are_tiny():
+    product = Product(
+        n_states=6, action_names=("u",), row_group=np.arange(7), row_action=np.array([-1] * 4 + [0, -1]),
+        row_ptr=np.array([0, 1, 2, 3, 4, 6, 7]), col=np.array([0, 1, 2, 3, 0, 5, 5]),
+        lo=np.array([1, 1, 1, 1, 0.5, 0.0, 1]), hi=np.array([1, 1, 1, 1, 1.0, 1e-15, 1]),
+        pair_cell=np.array([-1] * 4 + [0, 1]), pair_dfa=np.array([-1] * 4 + [0, 0]),
+        initial_state_of_cell=np.array([4, 5]), n_cells=2, n_dfa_states=1, dfa_propositions=(),
+    )
+    lumped, _ = lump_zero_lower_bounds(product)
+    es = slice(lumped.row_ptr[4], lumped.row_ptr[5])
+    assert lumped.col[es].tolist() == [0, product.truncated]
+    assert np.all(lumped.lo[es] > 0) and np.all(lumped.lo[es] <= lumped.hi[es])
+    assert lumped.lo[es][1] == lumped.hi[es][1] == 1e-15

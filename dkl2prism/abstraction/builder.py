@@ -40,6 +40,7 @@ cell are covered by the same bound), recomputing only the rest. :func:`assemble_
 
 from __future__ import annotations
 
+import dataclasses
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
@@ -65,7 +66,7 @@ LUMP_EPSILON = 1e-300  # ε: the lump's lower bound (positive for Storm, negligi
 CHUNK_PAIRS = 1 << 21  # (row, candidate) pairs evaluated at once: bounds memory to a few hundred MB
 REACH_TAIL_SHARE = 1e-2  # the per-side tail beyond the reach box is below truncation·share/(2n)
 
-Progress = Callable[[int, int], None]
+Progress = Callable[[str], None]  # receives one line of text per chunk (the project's convention)
 
 
 @dataclass(frozen=True)
@@ -273,7 +274,7 @@ def build_rows(
 
     mean_lo … var_hi: (n_actions, len(cells), n) bounds of the posterior mean and posterior variance
     of f(x, a) over each of those cells; noise_var (n,) the system noise (total variance = posterior
-    + noise). ``progress(rows_done, rows_total)`` is called after each chunk.
+    + noise). ``progress`` receives a line "transition rows done/total (p %)" after each chunk.
     """
     t0 = time.perf_counter()
     N, n = partition.n_cells, partition.dim
@@ -306,8 +307,7 @@ def build_rows(
     unlisted_hi = _unlisted_bound(index, g0, g1, m_lo, m_hi, s_lo, s_hi)
 
     lens = g1 - g0 + 1
-    pairs_per_row = np.prod(lens, axis=1) * index.max_count
-    bounds = _chunk_bounds(pairs_per_row, CHUNK_PAIRS)
+    bounds = _chunk_bounds(lens, index.max_count, CHUNK_PAIRS)
     pieces: list[tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]] = []
     n_candidates = 0
     n_dropped = 0
@@ -331,7 +331,7 @@ def build_rows(
         n_candidates += n_cand
         n_dropped += n_drop
         if progress is not None:
-            progress(int(r1), R)
+            progress(f"transition rows {int(r1)}/{R} ({100.0 * int(r1) / max(R, 1):.0f} %)")
     if pieces:
         counts = np.concatenate([p[0] for p in pieces])
         col = np.concatenate([p[1] for p in pieces])
@@ -362,13 +362,22 @@ def build_rows(
     )
 
 
-def _chunk_bounds(weights: np.ndarray, budget: int) -> np.ndarray:
-    """Row boundaries such that each chunk's total weight is about ``budget`` (at least one row)."""
-    if weights.size == 0:
-        return np.zeros(1, dtype=np.int64)
-    cum = np.cumsum(weights)
-    cuts = np.searchsorted(cum, np.arange(budget, int(cum[-1]), budget), side="left") + 1
-    return np.unique(np.concatenate([[0], np.minimum(cuts, weights.size), [weights.size]])).astype(np.int64)
+def _chunk_bounds(lens: np.ndarray, per_pair: int, budget: int) -> np.ndarray:
+    """Row boundaries such that (rows in chunk) × Π_d (widest range in the chunk along d) × per_pair
+    stays within ``budget`` (at least one row per chunk): the padded tables of a chunk fit the budget
+    even when one row's range is much wider than the others'. A loop over chunks, not rows."""
+    R = lens.shape[0]
+    bounds = [0]
+    r0 = 0
+    while r0 < R:
+        first = int(np.prod(lens[r0])) * per_pair
+        window = min(R - r0, budget // max(first, 1) + 1, 1 << 16)
+        run = np.maximum.accumulate(lens[r0 : r0 + window], axis=0).prod(axis=1) * per_pair
+        run = run * np.arange(1, window + 1)
+        k = max(int(np.searchsorted(run, budget, side="right")), 1)
+        r0 += k
+        bounds.append(r0)
+    return np.asarray(bounds, dtype=np.int64)
 
 
 def _reach_ranges(index: _GridIndex, r_lo: np.ndarray, r_hi: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -878,7 +887,7 @@ def build_abstraction(
     block = build_rows(partition, None, mean_lo, mean_hi, var_lo, var_hi, noise_var, truncation, progress)
     imdp = assemble_imdp(partition, block, action_names)
     report = AbstractionReport.of(block, imdp.n_states)
-    report = AbstractionReport(**{**report.__dict__, "seconds": time.perf_counter() - t0})
+    report = dataclasses.replace(report, seconds=time.perf_counter() - t0)  # rows + assembly + checks
     return Abstraction(imdp=imdp, rows=block, report=report)
 
 

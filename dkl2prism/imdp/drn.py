@@ -242,9 +242,8 @@ def _blank_table(punctuation: bytes) -> np.ndarray:
 
 
 def _per_line_count(indicator: np.ndarray, nl: np.ndarray) -> np.ndarray:
-    # count of True per line = difference of the running count at consecutive newlines
-    running = np.cumsum(indicator, dtype=np.int64)[nl]
-    return np.diff(running, prepend=0)
+    # line of each hit = how many newlines precede it (searchsorted beats a cumsum over every byte 10x)
+    return np.bincount(np.searchsorted(nl, np.flatnonzero(indicator)), minlength=len(nl))
 
 
 def parse_fields(block: np.ndarray, punctuation: bytes, pattern: Sequence[int], separator: bytes = b"",
@@ -261,7 +260,6 @@ def parse_fields(block: np.ndarray, punctuation: bytes, pattern: Sequence[int], 
     """
     nl = np.flatnonzero(block == 10)
     L = len(nl)
-    line_first = np.concatenate(([0], nl[:-1] + 1))
     marks = []
     for ch in punctuation:
         where_ch = block == ch
@@ -284,23 +282,24 @@ def parse_fields(block: np.ndarray, punctuation: bytes, pattern: Sequence[int], 
     filled = blanked > ord(" ")  # a field character; blanks and the newline separate fields
     starts = filled.copy()
     starts[1:] &= ~filled[:-1]
-    running = np.cumsum(starts, dtype=np.int64)
-
-    def upto(pos: np.ndarray) -> np.ndarray:  # field starts at or before byte pos (pos = -1: none)
-        return np.where(pos >= 0, running[np.maximum(pos, 0)], 0)
-
-    bounds = [line_first - 1, *marks, nl]
-    for k, want in enumerate(pattern):
-        got = upto(bounds[k + 1]) - upto(bounds[k])
-        if np.any(got != want):
-            i = int(np.argmax(got != want))
-            place = "before the first" if k == 0 else ("after the last" if k == len(pattern) - 1 else "between")
-            raise LineError(i, f"expected {want} field(s) {place} punctuation mark(s) of '{punctuation.decode()}', "
-                               f"found {got[i]}")
+    field_at = np.flatnonzero(starts)
+    field_line = np.searchsorted(nl, field_at)
     T = int(sum(pattern))
+    count = np.bincount(field_line, minlength=L)
+    if np.any(count != T):
+        i = int(np.argmax(count != T))
+        raise LineError(i, f"expected {T} fields, found {count[i]}")
+    # the segment of a field = how many punctuation marks of its line precede it
+    segment = np.zeros(field_at.shape, dtype=np.int64)
+    for pos in marks:
+        segment += field_at > pos[field_line]
+    bad_line = np.any(segment.reshape(L, T) != np.repeat(np.arange(len(pattern)), pattern), axis=1)
+    if bad_line.any():
+        raise LineError(int(np.argmax(bad_line)), f"fields are not where the format puts them (counts per gap "
+                                                  f"between '{punctuation.decode()}' must be {list(pattern)})")
     names = None
     if trailing_name:
-        first = np.flatnonzero(starts).reshape(L, T)[:, -1]  # start of each line's last field
+        first = field_at.reshape(L, T)[:, -1]  # start of each line's last field
         width = int((nl - first).max()) if L else 1
         idx = np.minimum(first[:, None] + np.arange(width), len(block) - 1)
         window = np.where(filled[idx] & (idx < nl[:, None]), blanked[idx], 0).astype(np.uint8)
@@ -404,7 +403,7 @@ def integer_column(lines: TextLines, select: np.ndarray, values: np.ndarray, wha
     if bad.any():
         e = int(np.argmax(bad))
         i = int(np.flatnonzero(select)[e])
-        raise ImdpError(f"{where}: line {lines.number(i)}: {what} {values[e]!r} is not an integer: "
+        raise ImdpError(f"{where}: line {lines.number(i)}: {what} {float(values[e])!r} is not an integer: "
                         f"{lines.text(i)[:100]!r}")
     return values.astype(np.int64)
 

@@ -97,10 +97,30 @@ def train_networks(xs: Sequence[np.ndarray], ys: Sequence[np.ndarray], hidden: S
     params = [p for wb in layers for p in wb]
     opt = torch.optim.Adam(params, lr=lr, fused=True)
     batches, b = _epoch_batches(n_points, batch_size, epochs, rng)
-    arange_a = torch.arange(n_nets)[:, None]
     batches_t = torch.as_tensor(batches)
     steps = batches_t.shape[0]
     report_every = max(1, steps // 5)
+    # Tiny batched matmuls: one thread is faster than two (no fork/join per op) and keeps the
+    # result bit-identical across machines with different core counts.
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        _run_steps(layers, opt, xs_t, ys_t, batches_t, lr, n_nets, report_every, progress)
+    finally:
+        torch.set_num_threads(threads)
+
+    nets = [_fold_into_sequential(layers, a, mx[a], sx[a], my[a], sy[a]) for a in range(n_nets)]
+    mse = np.stack([
+        np.mean((_forward_np(nets[a], xs[a]) - ys[a]) ** 2, axis=0) for a in range(n_nets)
+    ])
+    return nets, mse
+
+
+def _run_steps(layers: list[tuple[torch.Tensor, torch.Tensor]], opt: torch.optim.Optimizer, xs_t: torch.Tensor,
+               ys_t: torch.Tensor, batches_t: torch.Tensor, lr: float, n_nets: int, report_every: int,
+               progress: Callable[[str], None] | None) -> None:
+    arange_a = torch.arange(n_nets)[:, None]
+    steps = batches_t.shape[0]
     for step in range(steps):
         idx = batches_t[step]  # (A, B)
         xb = xs_t[arange_a, idx]
@@ -117,12 +137,6 @@ def train_networks(xs: Sequence[np.ndarray], ys: Sequence[np.ndarray], hidden: S
         opt.step()
         if progress is not None and (step + 1) % report_every == 0:
             progress(f"network pretraining: step {step + 1}/{steps}, mean loss {loss.item() / n_nets:.3g}")
-
-    nets = [_fold_into_sequential(layers, a, mx[a], sx[a], my[a], sy[a]) for a in range(n_nets)]
-    mse = np.stack([
-        np.mean((_forward_np(nets[a], xs[a]) - ys[a]) ** 2, axis=0) for a in range(n_nets)
-    ])
-    return nets, mse
 
 
 def _fold_into_sequential(layers: list[tuple[torch.Tensor, torch.Tensor]], a: int, mx: np.ndarray,

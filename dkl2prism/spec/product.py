@@ -121,6 +121,8 @@ def _ranges(starts: np.ndarray, counts: np.ndarray) -> np.ndarray:
 def build_product(imdp: IMDP, dfa: DFA) -> Product:
     """Build the reachable part of IMDP × DFA (see the module docstring for the semantics)."""
     n_dfa = dfa.n_states
+    n_letters = dfa.n_letters
+    delta_flat = dfa.delta.ravel()  # δ(s, ℓ) = delta_flat[s·2^k + ℓ]: 1-D gathers are ~5× faster than 2-D
     letters = state_letters(imdp, dfa)
     accepting = dfa.accepting
     rejecting = dfa.rejecting
@@ -162,7 +164,7 @@ def build_product(imdp: IMDP, dfa: DFA) -> Product:
         entries = _ranges(imdp.row_ptr[rows], entry_count)
         dfa_of_entry = np.repeat(np.repeat(s, row_count), entry_count)
         q_next = imdp.col[entries]
-        target, new = resolve(q_next, dfa.delta[dfa_of_entry, letters[q_next]])
+        target, new = resolve(q_next, delta_flat[dfa_of_entry * n_letters + letters[q_next]])
         pair_codes.append(frontier)
         pair_rows.append(rows)
         entry_src.append(entries)

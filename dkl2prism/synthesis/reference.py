@@ -66,12 +66,16 @@ def reachability(
     max_iter: int = 1_000_000,
 ) -> ReferenceResult:
     """Robust P(F target): the controller optimises (or follows ``strategy_rows``), nature resolves the
-    intervals. Iterates until no value changes by more than ``tol``."""
+    intervals. Iterates until no value changes by more than ``tol``.
+
+    The returned ``rows`` are the first rows attaining each state's value: fine for reading values, but in
+    an end component such a row need not be an optimal *strategy* (it may keep circling); use Storm's."""
     is_target = np.zeros(model.n_states, dtype=bool)
     is_target[np.asarray(target)] = True
     starts = model.row_group[:-1]
     values = is_target.astype(np.float64)
-    for it in range(1, max_iter + 1):
+    iterations = 0
+    for iterations in range(1, max_iter + 1):  # noqa: B007 (the count is returned)
         row_values = resolve_rows(model, values, nature)
         if strategy_rows is not None:
             new = row_values[strategy_rows]
@@ -96,4 +100,4 @@ def reachability(
         rows = np.full(model.n_states, -1, dtype=np.int64)
         hit = np.flatnonzero(good)[::-1]
         rows[row_state[hit]] = hit
-    return ReferenceResult(values=values, rows=rows, iterations=it)
+    return ReferenceResult(values=values, rows=rows, iterations=iterations)

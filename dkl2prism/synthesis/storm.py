@@ -20,11 +20,16 @@ the old row maps to one of the new row with the same mass on the kept successors
 
 from __future__ import annotations
 
+import io
+import json
+import tarfile
+import tempfile
 import time
 import warnings
 from collections.abc import Callable
 from dataclasses import dataclass, replace
-from typing import Any
+from pathlib import Path
+from typing import Any, Literal
 
 import numpy as np
 
@@ -81,6 +86,23 @@ class SynthesisResult:
         """(n_cells, n_dfa_states) action index for the controller, −1 where the pair is unreachable."""
         return self.table(self.strategy, -1)
 
+    def dense_tables(
+        self, product: Product | None = None, n_cells: int | None = None, n_dfa_states: int | None = None
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(strategy, p_lo, p_hi) as (n_cells, n_dfa_states) tables: −1 / NaN / NaN where no pair was built
+        (including accepting and rejecting DFA states, which the controller reads off the DFA). The
+        arguments, when given, are checked against the result's own sizes."""
+        if product is not None and not np.array_equal(product.pair_cell, self.pair_cell):
+            raise ImdpError("dense_tables: this result was computed on another product")
+        if (n_cells is not None and n_cells != self.n_cells) or (
+            n_dfa_states is not None and n_dfa_states != self.n_dfa_states
+        ):
+            raise ImdpError(
+                f"dense_tables: the result has {self.n_cells} cells × {self.n_dfa_states} DFA states, "
+                f"not {n_cells} × {n_dfa_states}"
+            )
+        return self.strategy_table(), self.table(self.p_lo, np.nan), self.table(self.p_hi, np.nan)
+
 
 # -- transformations ------------------------------------------------------------------------------------
 
@@ -97,9 +119,11 @@ def lump_zero_lower_bounds(product: Product, epsilon: float = LUMP_EPSILON) -> t
     kept_lo = np.bincount(entry_row[keep], weights=lo[keep], minlength=product.n_rows)
     zero_hi = np.bincount(entry_row[zero], weights=hi[zero], minlength=product.n_rows)
     has_zero = np.bincount(entry_row[zero], minlength=product.n_rows) > 0
-    delta = np.minimum(epsilon, 1.0 - kept_lo)
+    # δ ≤ 1 − Σ kept lower keeps Σ lower ≤ 1; δ ≤ Σ u keeps the lump's interval non-empty
+    delta = np.minimum(np.minimum(epsilon, 1.0 - kept_lo), zero_hi)
     # a lump is needed where zero entries could carry mass and the kept lower bounds leave room for δ > 0;
     # where Σ kept lower ≥ 1 every distribution puts no mass on the zero entries, so dropping them is exact
+    # (up to the float rounding of that sum, ~1e-16)
     lump = has_zero & (zero_hi > 0) & (delta > 0)
     lump_rows = np.flatnonzero(lump)
     new_row = np.concatenate([entry_row[keep], lump_rows])
@@ -139,6 +163,9 @@ def _stormpy() -> Any:
     return stormpy
 
 
+Builder = Literal["memory", "umb"]
+
+
 def build_storm_model(
     row_group: np.ndarray,
     row_ptr: np.ndarray,
@@ -146,20 +173,29 @@ def build_storm_model(
     lo: np.ndarray,
     hi: np.ndarray,
     labels: dict[str, np.ndarray],
+    builder: Builder = "memory",
 ) -> Any:
-    """A Storm interval MDP (``SparseMdp[Interval]``) from CSR arrays, built in memory.
+    """A Storm interval MDP (``SparseMdp[Interval]``) from CSR arrays.
 
-    Storm's builder takes one ``Interval`` object per entry (created in Python, the dominant cost) and the
-    rows/columns/row-group starts as sequences in one call.
+    ``"memory"``: Storm's ``SparseMatrixBuilder`` fed in one ``add_next_values`` call; it needs one pycarl
+    ``Interval`` object per entry, created in Python (≈1–3 µs each, the dominant cost; stormpy 2.0 has no
+    array constructor). ``"umb"``: the same arrays written as raw binary into a UMB archive (Storm's binary
+    model format: CSR arrays of uint64, (lo, hi) float64 pairs, bit-packed labels) in a private temporary
+    directory and read by Storm's C++ importer; no per-entry Python work (≈10× faster on large models).
+    The label "init" gives the initial states.
     """
+    if builder == "umb":
+        return _build_via_umb(row_group, row_ptr, col, lo, hi, labels)
+    if builder != "memory":
+        raise ConfigError(f"The Storm model builder must be 'memory' or 'umb'. Got {builder!r} instead.")
     stormpy = _stormpy()
     st = stormpy.developer.storage
     interval = stormpy.Interval
     n_states = int(row_group.shape[0] - 1)
     n_rows = int(row_ptr.shape[0] - 1)
     entry_row = np.repeat(np.arange(n_rows, dtype=np.int64), np.diff(row_ptr))
-    values = np.frompyfunc(interval, 2, 1)(lo, hi)  # one Interval per entry: the dominant cost (≈0.5–1.5 µs)
-    builder = st.SparseMatrixBuilder[interval](
+    values = np.frompyfunc(interval, 2, 1)(lo, hi).tolist()  # one Interval per entry: the dominant cost
+    matrix_builder = st.SparseMatrixBuilder[interval](
         rows=n_rows,
         columns=n_states,
         entries=int(col.shape[0]),
@@ -167,14 +203,86 @@ def build_storm_model(
         has_custom_row_grouping=True,
         row_groups=n_states,
     )
-    builder.add_next_values(entry_row.tolist(), col.tolist(), values, row_group[:-1].tolist())
-    matrix = builder.build(n_rows, n_states, n_states)
+    matrix_builder.add_next_values(entry_row.tolist(), col.tolist(), values, row_group[:-1].tolist())
+    matrix = matrix_builder.build(n_rows, n_states, n_states)
     labeling = st.StateLabeling(n_states)
     for name, states in labels.items():
         labeling.add_label(name)
         labeling.set_states(name, st.BitVector(n_states, np.asarray(states, dtype=np.int64).tolist()))
     components = st.SparseModelComponents[interval](transition_matrix=matrix, state_labeling=labeling)
     return st.SparseMdp[interval](components)
+
+
+def _bit_vector(n: int, states: np.ndarray) -> bytes:
+    """UMB bit vector: bit i of the little-endian uint64 word i // 64 is state i."""
+    bits = np.zeros(-(-n // 64) * 64, dtype=bool)
+    bits[np.asarray(states, dtype=np.int64)] = True
+    return np.packbits(bits, bitorder="little").tobytes()
+
+
+def _build_via_umb(
+    row_group: np.ndarray,
+    row_ptr: np.ndarray,
+    col: np.ndarray,
+    lo: np.ndarray,
+    hi: np.ndarray,
+    labels: dict[str, np.ndarray],
+) -> Any:
+    stormpy = _stormpy()
+    st = stormpy.developer.storage
+    n_states, n_rows, n_entries = int(row_group.shape[0] - 1), int(row_ptr.shape[0] - 1), int(col.shape[0])
+    initial = np.asarray(labels.get("init", np.array([0])), dtype=np.int64)
+    aps = {name: states for name, states in labels.items() if name != "init"}  # Storm adds "init" itself
+    index = {
+        "format-version": 1,
+        "format-revision": 0,
+        "file-data": {"tool": "dkl2prism"},
+        "transition-system": {
+            "time": "discrete",
+            "#players": 1,
+            "#states": n_states,
+            "#initial-states": int(np.unique(initial).size),
+            "#choices": n_rows,
+            "#choice-actions": 0,
+            "#branches": n_entries,
+            "#branch-actions": 0,
+            "#observations": 0,
+            "branch-probability-type": {"type": "double-interval", "size": 128},
+        },
+        "annotations": {
+            "aps": {
+                name: {"alias": name, "applies-to": ["states"], "type": {"type": "bool", "size": 1}}
+                for name in aps
+            }
+        },
+    }
+    files = {
+        "index.json": json.dumps(index).encode(),
+        "state-to-choices.bin": np.ascontiguousarray(row_group, dtype="<u8").tobytes(),
+        "state-is-initial.bin": _bit_vector(n_states, initial),
+        "choice-to-branches.bin": np.ascontiguousarray(row_ptr, dtype="<u8").tobytes(),
+        "branch-to-target.bin": np.ascontiguousarray(col, dtype="<u8").tobytes(),
+        "branch-to-probability.bin": np.ascontiguousarray(np.stack([lo, hi], axis=1), dtype="<f8").tobytes(),
+    }
+    for name, states in aps.items():
+        files[f"annotations/aps/{name}/states/values.bin"] = _bit_vector(n_states, states)
+    with tempfile.TemporaryDirectory(prefix="dkl2prism-umb-") as tmp:
+        path = str(Path(tmp) / "model.umb")
+        with tarfile.open(path, "w") as archive:
+            for name, data in files.items():
+                info = tarfile.TarInfo(name)
+                info.size = len(data)
+                archive.addfile(info, io.BytesIO(data))
+        try:
+            options = st.UmbImportOptions()
+            options.build_state_valuations = False  # none are written; asking for them makes Storm warn
+            options.build_choice_labeling = False
+            model = st.sparse_model_from_umb(st.import_umb(path, options), options)
+        except RuntimeError as exc:
+            raise ToolError(f"Storm could not read the UMB model: {exc}; use builder='memory'") from None
+    if not model.supports_uncertainty or model.nr_states != n_states or model.nr_transitions != n_entries:
+        raise ToolError("Storm read the UMB model back with another size or value type; use builder='memory'")
+    return model
 
 
 def _environment(precision: float) -> Any:
@@ -210,6 +318,10 @@ def check_reachability(
 ) -> tuple[np.ndarray, Any]:
     """Storm's value of P{max|min}=? [F label] under an uncertainty resolution mode ("ROBUST", "MINIMIZE", ...)
     for every state, and the scheduler (for an MDP). Low-level: :func:`synthesize` is the pipeline's entry."""
+    if mode not in ("ROBUST", "COOPERATIVE", "MINIMIZE", "MAXIMIZE"):
+        raise ConfigError(f"The uncertainty resolution mode must be ROBUST, COOPERATIVE, MINIMIZE or MAXIMIZE. "
+                          f"Got {mode!r} instead.")
+    _check_precision(precision)
     prop = f'P{"max" if maximise else "min"}=? [F "{label}"]'
     result = _check(model, prop, mode, _environment(precision), scheduler=True)
     return np.asarray(result.get_value_vector(), dtype=np.float64), result.get_scheduler()
@@ -226,7 +338,7 @@ def _scheduler_rows(scheduler: Any, row_group: np.ndarray) -> np.ndarray:
     return rows
 
 
-def _induced(product: Product, rows: np.ndarray, labels: dict[str, np.ndarray]) -> Any:
+def _induced(product: Product, rows: np.ndarray, labels: dict[str, np.ndarray], builder: Builder) -> Any:
     """The interval DTMC (an interval MDP with one row per state) of a fixed strategy: row ``rows[s]``."""
     counts = product.row_ptr[rows + 1] - product.row_ptr[rows]
     starts = product.row_ptr[rows]
@@ -240,6 +352,7 @@ def _induced(product: Product, rows: np.ndarray, labels: dict[str, np.ndarray]) 
         product.lo[entries],
         product.hi[entries],
         labels,
+        builder,
     )
 
 
@@ -273,24 +386,37 @@ def _strategy_rows(product: Product, strategy: np.ndarray) -> np.ndarray:
 
 
 def evaluate_strategy(
-    product: Product, strategy: np.ndarray, precision: float = DEFAULT_PRECISION
+    product: Product, strategy: np.ndarray, precision: float = DEFAULT_PRECISION, builder: Builder = "memory"
 ) -> tuple[np.ndarray, np.ndarray]:
     """(p̌, p̂) per product state of a fixed memoryless strategy (action per state), as in :func:`synthesize`."""
+    _check_precision(precision)
     product, _ = lump_zero_lower_bounds(product)
     labels = _labels(product)
-    model = _induced(product, _strategy_rows(product, strategy), labels)
+    model = _induced(product, _strategy_rows(product, strategy), labels, builder)
     env = _environment(precision)
     p_lo = np.asarray(_check(model, 'Pmin=? [F "accept"]', "MINIMIZE", env).get_value_vector())
     p_fail = np.asarray(_check(model, 'Pmin=? [F "fail"]', "MINIMIZE", env).get_value_vector())
     return p_lo, 1.0 - p_fail
 
 
-def synthesize(
-    product: Product, precision: float = DEFAULT_PRECISION, progress: Progress | None = None
-) -> SynthesisResult:
-    """Robust strategy maximising the worst-case probability of satisfying φ, and its bounds p̌ ≤ p̂."""
-    if not (isinstance(precision, (int, float)) and 0 < precision < 1):
+def _check_precision(precision: float) -> None:
+    if isinstance(precision, bool) or not (isinstance(precision, (int, float)) and 0 < precision < 1):
         raise ConfigError(f"The precision of synthesis must be a number in (0, 1). Got {precision!r} instead.")
+
+
+def synthesize(
+    product: Product,
+    precision: float = DEFAULT_PRECISION,
+    progress: Progress | None = None,
+    builder: Builder = "memory",
+) -> SynthesisResult:
+    """Robust strategy maximising the worst-case probability of satisfying φ, and its bounds p̌ ≤ p̂.
+
+    ``precision`` is Storm's (relative) value-iteration stopping test; the bounds are sound whatever it is,
+    it only sets how tight they are. ``progress`` receives one line per stage. ``builder``: see
+    :func:`build_storm_model`.
+    """
+    _check_precision(precision)
     say = progress or (lambda _msg: None)
     t0 = time.perf_counter()
     product, n_lumped = lump_zero_lower_bounds(product)
@@ -303,7 +429,9 @@ def synthesize(
     labels = _labels(product)
     say(f"building Storm model: {product.n_states} states, {product.n_rows} choices, "
         f"{product.n_transitions} transitions")
-    model = build_storm_model(product.row_group, product.row_ptr, product.col, product.lo, product.hi, labels)
+    model = build_storm_model(
+        product.row_group, product.row_ptr, product.col, product.lo, product.hi, labels, builder
+    )
     t1 = time.perf_counter()
     say("robust Pmax [F accept] with scheduler")
     env = _environment(precision)
@@ -345,8 +473,12 @@ def synthesize(
 
 
 def check_imdp(
-    imdp: IMDP, formula: str, precision: float = DEFAULT_PRECISION, timeout_s: float = 30.0
+    imdp: IMDP,
+    formula: str,
+    precision: float = DEFAULT_PRECISION,
+    timeout_s: float = 30.0,
+    builder: Builder = "memory",
 ) -> SynthesisResult:
     """Glue for ``dkl2prism check``: formula over the IMDP's own labels → DFA → product → synthesis."""
     dfa = ltlf_to_dfa(formula, imdp.propositions, timeout_s=timeout_s)
-    return synthesize(build_product(imdp, dfa), precision=precision)
+    return synthesize(build_product(imdp, dfa), precision=precision, builder=builder)
