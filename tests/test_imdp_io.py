@@ -191,7 +191,7 @@ def _line_of(lines: list[str], prefix: str, nth: int = 0) -> int:
         ("\t\t", "\t\t3 : [0.1, abc]", "'abc' is not a number"),
         ("\t\t", "\t\t3 : [0.1, 0.2] 7", "expected 3 fields, found 4"),
         ("\t\t", "\t\t3 4 : [0.1, ]", "fields are not where the format puts them"),
-        ("\t\t", "\t\t1.5 : [0.1, 0.2]", "successor 1.5 is not an integer"),
+        ("\t\t", "\t\t1.5 : [0.1, 0.2]", "'1.5' is not an integer"),
         ("\t\t", "\t\t99 : [0.1, 0.2]", "successor 99 is not a state"),
         ("\t\t", "\t\t3 [0.1, 0.2]", "expected exactly one ':'"),
         ("\taction", "\taction a7", "action 'a7' is not declared"),

@@ -19,7 +19,9 @@ from dkl2prism.learning import accuracy_report, format_accuracy_table, load_mode
 from dkl2prism.learning.calibration import (
     calibrate_action,
     coverage_at,
+    floor_for,
     inflation_for,
+    required_floor,
     required_inflation,
 )
 from dkl2prism.learning.gp import GPHyper, make_batch_gp, posterior_arrays
@@ -44,7 +46,8 @@ def splits(sys2d):
 @pytest.fixture(scope="module")
 def trained(sys2d, splits):
     """One small model of every kind (shared by the cheap tests)."""
-    return {kind: train_model(dataclasses.replace(FAST, kind=kind), sys2d, *splits, seed=0) for kind in MODEL_KINDS}
+    return {kind: train_model(dataclasses.replace(FAST, kind=kind), sys2d, *splits, seed=0)
+            for kind in MODEL_KINDS}
 
 
 # --------------------------------------------------------------------------------------------------
@@ -67,7 +70,7 @@ def test_shapes_and_contract(trained, sys2d, kind):
             assert all(isinstance(layer, nn.Linear | nn.ReLU) for layer in ap.network)
             assert not any(p.requires_grad for p in ap.network.parameters())
         for j, dp in enumerate(ap.dims):
-            expect = {"gp": "state", "nngp": "state", "nngp-l": "state"}.get(kind, "net_all" if "f-" in kind else "net_j")
+            expect = "state" if kind in ("gp", "nngp", "nngp-l") else ("net_all" if "f-" in kind else "net_j")
             assert dp.kernel_input == expect and dp.dim == j
             assert dp.mean_net == kind.startswith("nngp")
             assert dp.z_train.shape == (60, 1 if expect == "net_j" else 2)
@@ -211,7 +214,8 @@ def test_posterior_hand_case():
     from dkl2prism.learning.posterior import DimPosterior
 
     dp = DimPosterior(kernel_input="net_j", dim=0, z_train=np.array([[0.0]]), alpha=alpha, chol=chol,
-                      lengthscale=0.5, outputscale=2.0, noise=0.5, out_shift=1.0, out_scale=3.0, var_scale=9.0 * 2)
+                      lengthscale=0.5, outputscale=2.0, noise=0.5, out_shift=1.0, out_scale=3.0,
+                      var_scale=9.0 * 2)
     k = 2.0 * np.exp(-(0.3**2) / (2 * 0.25))
     mu, var = dp.predict_from_kernel_input(np.array([[0.3]]))
     assert mu[0] == pytest.approx(1.0 + 3.0 * k * 1.5 / 2.5)
@@ -238,7 +242,8 @@ def test_model_prediction_equals_hand_assembled_formula(trained, kind):
             t_train = kk @ dp.alpha  # the standardised targets alpha was solved from
             t_mean = k @ np.linalg.solve(kk, t_train)
             expect_mu = dp.out_shift + dp.out_scale * t_mean + (g[:, j] if dp.mean_net else 0.0)
-            expect_var = dp.var_scale * (dp.outputscale - np.einsum("ij,ij->i", k, np.linalg.solve(kk, k.T).T))
+            quad = np.einsum("ij,ij->i", k, np.linalg.solve(kk, k.T).T)
+            expect_var = dp.var_scale * (dp.outputscale - quad)
             np.testing.assert_allclose(mu[:, j], expect_mu, rtol=1e-7, atol=1e-9)
             np.testing.assert_allclose(var[:, j], np.maximum(expect_var, 0), rtol=1e-5, atol=1e-12)
 
@@ -274,12 +279,26 @@ def test_calibration_restores_coverage_of_overconfident_gaussian():
     n, nv = 4000, np.array([1e-4, 1e-4])
     var = rng.uniform(0.5e-4, 2e-4, size=(n, 2))
     resid = rng.normal(size=(n, 2)) * np.sqrt(25 * var + nv)
-    c, raw, cross = calibrate_action(resid, var, nv, rng)
-    assert np.all(raw < 0.85) and np.all(cross > 0.94)
-    assert np.all((c > 18) & (c < 34))
+    cal = calibrate_action(resid, var, nv, rng)
+    assert np.all(cal.coverage_raw < 0.85) and np.all(cal.coverage > 0.94)
+    assert np.all((cal.inflation > 18) & (cal.inflation < 34))
     honest = rng.normal(size=(n, 2)) * np.sqrt(var + nv)
-    c1, raw1, _ = calibrate_action(honest, var, nv, rng)
-    assert np.all(c1 < 1.6) and np.all(raw1 > 0.94)
+    cal1 = calibrate_action(honest, var, nv, rng)
+    assert np.all(cal1.inflation < 1.6) and np.all(cal1.coverage_raw > 0.94)
+    assert np.all(cal1.var_floor < 0.3 * var.mean())
+
+
+def test_floor_restores_coverage_of_additive_error():
+    """Errors with an extra constant variance 4e-4: the floor finds ≈ 4e-4 and covers ≈ 0.954."""
+    rng = np.random.default_rng(2)
+    n, nv = 6000, np.array([1e-4])
+    var = rng.uniform(1e-6, 1e-5, size=(n, 1))
+    resid = rng.normal(size=(n, 1)) * np.sqrt(var + 4e-4 + nv)
+    cal = calibrate_action(resid, var, nv, rng)
+    assert 2.5e-4 < cal.var_floor[0] < 6e-4
+    assert cal.coverage_floor[0] > 0.94 and cal.coverage[0] > 0.94
+    v_i = required_floor(resid, var, nv)
+    assert np.mean(v_i <= floor_for(v_i)) >= 0.954
 
 
 # --------------------------------------------------------------------------------------------------
@@ -292,10 +311,17 @@ def paper_splits(sys2d):
     return split_for_task(data, 1000, 100, 2000, seed=0)
 
 
+@pytest.fixture(scope="module")
+def paper_models(sys2d, paper_splits):
+    """GP and S-DKL on the paper's 2D data sizes (network 2-64-64-2, shortened training)."""
+    cfg = ModelConfig(hidden=(64, 64), epochs=150, gp_steps=150, gp_lr=0.1)
+    return {kind: train_model(dataclasses.replace(cfg, kind=kind), sys2d, *paper_splits, seed=0)
+            for kind in ("gp", "s-dkl")}
+
+
 @pytest.mark.parametrize("kind, max_err_mu, max_err_sigma", [("gp", 0.05, 0.05), ("s-dkl", 0.07, 0.06)])
-def test_2d_accuracy_thresholds(sys2d, paper_splits, kind, max_err_mu, max_err_sigma):
-    cfg = ModelConfig(kind=kind, hidden=(64, 64), epochs=150, gp_steps=200)
-    m = train_model(cfg, sys2d, *paper_splits, seed=0)
+def test_2d_accuracy_thresholds(sys2d, paper_models, kind, max_err_mu, max_err_sigma):
+    m = paper_models[kind]
     rep = accuracy_report(m, sys2d, action=0, n_test=20_000, seed=1)
     raw = accuracy_report(m.uncalibrated(), sys2d, action=0, n_test=20_000, seed=1)
     assert rep["err_mu"] < max_err_mu
@@ -307,24 +333,34 @@ def test_2d_accuracy_thresholds(sys2d, paper_splits, kind, max_err_mu, max_err_s
     assert "err_mu" in format_accuracy_table({kind: {**rep, "raw": raw}})
 
 
-def test_broken_model_fails_the_thresholds(sys2d, paper_splits, trained):
+def test_broken_model_fails_the_thresholds(sys2d, paper_models):
     """A model of the wrong action is far off: the accuracy check is not vacuous."""
-    m = train_model(ModelConfig(kind="gp", gp_steps=100), sys2d, *paper_splits, seed=0)
+    m = paper_models["gp"]
     wrong = dataclasses.replace(m, actions=(m.actions[1],) + m.actions[1:])
     rep = accuracy_report(wrong, sys2d, action=0, n_test=5_000, seed=1)
     assert rep["err_mu"] > 0.5 and rep["coverage_2sigma"] < 0.5
 
 
-def test_calibration_raises_heldout_coverage(sys2d, paper_splits):
-    """S-DKL's raw posterior is over-confident; calibrated, held-out coverage is ≥ 0.93 (fresh data)."""
-    cfg = ModelConfig(kind="s-dkl", hidden=(64, 64), epochs=150, gp_steps=200)
-    m = train_model(cfg, sys2d, *paper_splits, seed=0)
+def test_calibration_raises_heldout_coverage(sys2d, paper_models):
+    """S-DKL's raw posterior is over-confident; calibrated, coverage on fresh noisy data is ≥ 0.93."""
+    m = paper_models["s-dkl"]
     fresh = simulate(sys2d, 3000, seed=99)
+    raw_cov = []
     for a in range(4):
         x, y = fresh.for_action(a)
-        for model, ok in ((m, True), (m.uncalibrated(), False)):
-            mu, var = model.predict(x, a)
-            cov = np.mean(np.abs(y - mu) <= 2 * np.sqrt(var + sys2d.noise_var), axis=0)
-            if ok:
-                assert np.all(cov >= 0.93), (a, cov)
-    assert np.max(m.calibration.inflation) > 1.5  # it did have to inflate
+        mu, var = m.predict(x, a)
+        assert np.all(np.mean(np.abs(y - mu) <= 2 * np.sqrt(var + sys2d.noise_var), axis=0) >= 0.93)
+        mu, var = m.uncalibrated().predict(x, a)
+        raw_cov.append(np.mean(np.abs(y - mu) <= 2 * np.sqrt(var + sys2d.noise_var), axis=0))
+    assert np.min(raw_cov) < 0.93  # it was over-confident before
+    assert np.max(m.calibration.inflation) > 1.5  # and it did have to inflate
+    assert m.calibrated_ok == m.calibration.calibrated_ok
+
+
+def test_uncalibrated_model_flagged(sys2d, paper_splits):
+    """With calibration off, an over-confident S-DKL is flagged (calibrated_ok False, raw numbers kept)."""
+    cfg = ModelConfig(kind="s-dkl", hidden=(64, 64), epochs=150, gp_steps=150, gp_lr=0.1, calibrate=False)
+    m = train_model(cfg, sys2d, *paper_splits, seed=0)
+    assert np.all(m.calibration.inflation == 1.0)
+    assert np.array_equal(m.calibration.holdout_coverage, m.calibration.holdout_coverage_raw)
+    assert not m.calibrated_ok

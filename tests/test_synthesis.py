@@ -330,7 +330,12 @@ def test_dense_tables_for_the_controller():
     built = strategy >= 0
     assert built.sum() == 5 and np.all(np.isnan(p_lo[~built])) and np.all(np.isnan(p_hi[~built]))
     s_c = dfa.step(dfa.initial, {"c"})
+    s_a = dfa.step(dfa.initial, {"a"})
     assert p_lo[0, s_c] == pytest.approx(0.75, abs=2e-5)
+    # the strategy has memory through the DFA: in cell 1 go right (to a) once c was seen, left (to c) after a
+    left, right = imdp.action_names.index("left"), imdp.action_names.index("right")
+    assert strategy[1, s_c] == right and strategy[1, s_a] == left
+    assert p_lo[1, s_a] == pytest.approx(1.0, abs=1e-5)
     assert np.all(p_lo[built] <= p_hi[built])
     with pytest.raises(Exception, match="cells"):
         result.dense_tables(product, 4, dfa.n_states)
@@ -375,3 +380,64 @@ def test_lumped_interval_never_empty_when_the_zero_entries_are_tiny():
     assert lumped.col[es].tolist() == [0, product.truncated]
     assert np.all(lumped.lo[es] > 0) and np.all(lumped.lo[es] <= lumped.hi[es])
     assert lumped.lo[es][1] == lumped.hi[es][1] == 1e-15
+
+
+def _fixed_distribution(imdp):
+    """One distribution per row inside its intervals: p = lo + (1 − Σ lo) (hi − lo) / Σ (hi − lo)."""
+    entry_row = np.repeat(np.arange(imdp.n_rows), np.diff(imdp.row_ptr))
+    slack = imdp.hi - imdp.lo
+    free = 1 - np.bincount(entry_row, weights=imdp.lo, minlength=imdp.n_rows)
+    total = np.bincount(entry_row, weights=slack, minlength=imdp.n_rows)
+    p = imdp.lo + free[entry_row] * slack / np.where(total > 0, total, 1)[entry_row]
+    assert np.all(p >= imdp.lo - 1e-12) and np.all(p <= imdp.hi + 1e-12)
+    return p
+
+
+@needs_mona
+@pytest.mark.parametrize("seed", [0, 1])
+def test_monte_carlo_on_the_imdp_with_the_dfa_lies_within_the_bounds(seed):
+    """Simulate the IMDP itself (one fixed distribution per row) with the DFA run alongside and the
+    synthesised strategy table as controller: the frequency of acceptance lies in [p̌, p̂] from each cell.
+    This checks product semantics, Storm's strategy and the bounds together, independently of the product."""
+    imdp = random_imdp(60, 3, 6, seed, width=0.6)
+    dfa = ltlf_to_dfa("G(!b) & F(a) & F(c)", imdp.propositions)
+    result = synthesize(build_product(imdp, dfa))
+    table = result.strategy_table()
+    from dkl2prism.spec import state_letters
+
+    letters = state_letters(imdp, dfa)
+    p = _fixed_distribution(imdp)
+    cum = np.cumsum(p)
+    rng = np.random.default_rng(100 + seed)
+    n_runs, horizon = 4000, 400
+    outside, truncated = imdp.special_states["outside"], imdp.special_states["truncated"]
+    rejecting = dfa.rejecting
+    for cell in rng.choice(imdp.n_cells, size=8, replace=False):
+        q = np.full(n_runs, cell)
+        s = np.full(n_runs, dfa.delta[dfa.initial, letters[cell]])
+        accepted = np.zeros(n_runs, dtype=bool)
+        trunc = np.zeros(n_runs, dtype=bool)
+        live = np.ones(n_runs, dtype=bool)
+        for _ in range(horizon):
+            accepted |= live & dfa.accepting[s]
+            trunc |= live & (q == truncated)
+            live &= ~(dfa.accepting[s] | rejecting[s] | (q == outside) | (q == truncated))
+            if not live.any():
+                break
+            idx = np.flatnonzero(live)
+            action = table[q[idx], s[idx]]
+            assert np.all(action >= 0), "the controller met a pair the product did not build"
+            row = imdp.row_group[q[idx]] + action  # rows of a cell are its actions in order here
+            assert np.all(imdp.row_action[row] == action)
+            start = imdp.row_ptr[row]
+            base = np.where(start > 0, cum[np.maximum(start - 1, 0)], 0.0)
+            u = base + rng.random(idx.size) * (cum[imdp.row_ptr[row + 1] - 1] - base)
+            e = np.minimum(np.searchsorted(cum, u, side="right"), imdp.row_ptr[row + 1] - 1)
+            q[idx] = imdp.col[e]
+            s[idx] = dfa.delta[s[idx], letters[q[idx]]]
+        lo, hi = result.cell_p_lo[cell], result.cell_p_hi[cell]
+        freq_lo = accepted.mean()
+        freq_hi = (accepted | trunc | live).mean()  # unfinished runs may still succeed
+        sigma = 0.5 / np.sqrt(n_runs)
+        assert freq_lo >= lo - 4 * sigma - 1e-6, (cell, freq_lo, lo)
+        assert freq_hi <= hi + 4 * sigma + 1e-6, (cell, freq_hi, hi)

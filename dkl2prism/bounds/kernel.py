@@ -303,11 +303,23 @@ def _gp_box_bounds(
 def _bnb_chunk(
     pre: _Prepared, zlo: np.ndarray, zhi: np.ndarray, bnb: BranchAndBound
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Branch and bound over the boxes of one chunk.
+
+    Each round bounds the *alive* sub-boxes. Afterwards every alive sub-box is either
+      - dropped: each of its four bounds is beaten, with margin, by a value attained in its box, so no
+        extreme of the box lies in it;
+      - frozen: its bounds are within tolerance of the attained values; they stay in the box's
+        accumulators (``frz_*``) and it is not bounded again;
+      - split in two along its widest side; the halves are alive next round.
+    A box's bound in a round is the extreme over its frozen and alive sub-boxes, i.e. over all sub-boxes
+    that can hold an extreme; the result is the tightest bound of any round (each is sound).
+    """
     n_box = zlo.shape[0]
     inf = np.inf
-    # final bounds per box: the tightest over rounds (each round's bound is sound on its own)
     m_lo, m_hi = np.full(n_box, -inf), np.full(n_box, inf)
     v_lo, v_hi = np.full(n_box, -inf), np.full(n_box, inf)
+    frz_m_lo, frz_m_hi = np.full(n_box, inf), np.full(n_box, -inf)
+    frz_v_lo, frz_v_hi = np.full(n_box, inf), np.full(n_box, -inf)
     seen_m_lo, seen_m_hi = np.full(n_box, inf), np.full(n_box, -inf)
     seen_v_lo, seen_v_hi = np.full(n_box, inf), np.full(n_box, -inf)
     owner = np.arange(n_box)
@@ -316,17 +328,14 @@ def _bnb_chunk(
     m_scale = np.sqrt(pre.s2) * pre.alpha_l1 / np.sqrt(max(pre.alpha.size, 1))
     for rnd in range(bnb.max_rounds + 1):
         sb = _bound_in_slices(pre, c, h, bnb.chunk_boxes)
-        # bounds over the alive sub-boxes of each box (the extreme over ALL of them)
-        r_m_hi = np.full(n_box, -inf)
-        r_m_lo = np.full(n_box, inf)
-        r_v_hi = np.full(n_box, -inf)
-        r_v_lo = np.full(n_box, inf)
+        active = np.zeros(n_box, dtype=bool)
+        active[owner] = True
+        r_m_hi, r_m_lo = frz_m_hi.copy(), frz_m_lo.copy()
+        r_v_hi, r_v_lo = frz_v_hi.copy(), frz_v_lo.copy()
         np.maximum.at(r_m_hi, owner, sb.mean_hi)
         np.minimum.at(r_m_lo, owner, sb.mean_lo)
         np.maximum.at(r_v_hi, owner, sb.var_hi)
         np.minimum.at(r_v_lo, owner, sb.var_lo)
-        active = np.zeros(n_box, dtype=bool)
-        active[owner] = True
         m_hi[active] = np.minimum(m_hi[active], r_m_hi[active])
         m_lo[active] = np.maximum(m_lo[active], r_m_lo[active])
         v_hi[active] = np.minimum(v_hi[active], r_v_hi[active])
@@ -337,29 +346,28 @@ def _bnb_chunk(
         np.maximum.at(seen_v_hi, owner, sb.var_seen)
         if rnd == bnb.max_rounds:
             break
-        tol_m = bnb.rel_tol * (seen_m_hi - seen_m_lo) + bnb.abs_tol * m_scale
-        tol_v = bnb.rel_tol * (seen_v_hi - seen_v_lo) + bnb.abs_tol * pre.s2
-        need = active & (
-            (m_hi - seen_m_hi > tol_m)
-            | (seen_m_lo - m_lo > tol_m)
-            | (v_hi - seen_v_hi > tol_v)
-            | (seen_v_lo - v_lo > tol_v)
-        )
-        # A sub-box whose every bound is beaten by a value attained in its box cannot hold an extreme.
-        # Attained values carry float error, so beat them by the margins.
+        o = owner
+        tol_m = (bnb.rel_tol * (seen_m_hi - seen_m_lo) + bnb.abs_tol * m_scale)[o]
+        tol_v = (bnb.rel_tol * (seen_v_hi - seen_v_lo) + bnb.abs_tol * pre.s2)[o]
+        # Attained values carry float error: beat them by the margins before dropping a sub-box.
         mm = 2.0 * (pre.mean_margin_base + pre.mean_margin_per_z2 * np.sum((np.abs(c) + h) ** 2, axis=1))
         vm = 2.0 * pre.var_margin
-        useful = (
-            (sb.mean_hi > seen_m_hi[owner] - mm)
-            | (sb.mean_lo < seen_m_lo[owner] + mm)
-            | (sb.var_hi > seen_v_hi[owner] - vm)
-            | (sb.var_lo < seen_v_lo[owner] + vm)
-        )
-        keep = need[owner] & useful
-        if not np.any(keep) or 2 * int(np.count_nonzero(keep)) > bnb.max_subboxes:
+        gap_m_hi = sb.mean_hi - seen_m_hi[o]
+        gap_m_lo = seen_m_lo[o] - sb.mean_lo
+        gap_v_hi = sb.var_hi - seen_v_hi[o]
+        gap_v_lo = seen_v_lo[o] - sb.var_lo
+        useful = (gap_m_hi > -mm) | (gap_m_lo > -mm) | (gap_v_hi > -vm) | (gap_v_lo > -vm)
+        split = (gap_m_hi > tol_m) | (gap_m_lo > tol_m) | (gap_v_hi > tol_v) | (gap_v_lo > tol_v)
+        n_split = int(np.count_nonzero(split))
+        if n_split == 0 or 2 * n_split > bnb.max_subboxes:
             break
-        c, h, owner = c[keep], h[keep], owner[keep]
-        # halve every kept sub-box along its widest side (one lengthscale for all sides)
+        frz = useful & ~split
+        np.maximum.at(frz_m_hi, o[frz], sb.mean_hi[frz])
+        np.minimum.at(frz_m_lo, o[frz], sb.mean_lo[frz])
+        np.maximum.at(frz_v_hi, o[frz], sb.var_hi[frz])
+        np.minimum.at(frz_v_lo, o[frz], sb.var_lo[frz])
+        c, h, owner = c[split], h[split], owner[split]
+        # halve every split sub-box along its widest side (one lengthscale for all sides)
         d = np.argmax(h, axis=1)
         rows = np.arange(c.shape[0])
         h = h.copy()

@@ -159,7 +159,7 @@ def _read_sta(path: Path, S: int) -> tuple[np.ndarray, np.ndarray | None, np.nda
     select &= lines.first_chars() != 0  # skip blank lines
     if int(select.sum()) != S:
         raise ImdpError(f"{where}: {int(select.sum())} state lines, but the .tra file declares {S} states")
-    fields, _ = parse_selected(lines, select, b":()", [1, 0, 1 + 2 * n, 0], where, b",", 2 * n)
+    fields, _ = parse_selected(lines, select, b":()", [1, 0, 1 + 2 * n, 0], where, b",", 2 * n, leading_ints=2)
     ids = integer_column(lines, select, fields[:, 0], "state index", where)
     if not np.array_equal(ids, np.arange(S)):
         i = int(np.argmax(ids != np.arange(S)))
@@ -221,7 +221,8 @@ def read_prism(base_path: str | os.PathLike[str], action_names: tuple[str, ...] 
     select &= lines.first_chars() != 0
     if int(select.sum()) != E:
         raise ImdpError(f"{where}: line 1 declares {E} transitions, the file has {int(select.sum())}")
-    fields, names_field = parse_selected(lines, select, b"[,]", [3, 1, 1, 1], where, trailing_name=True)
+    fields, names_field = parse_selected(lines, select, b"[,]", [3, 1, 1, 1], where, trailing_name=True,
+                                         leading_ints=3)
     assert names_field is not None
     src = integer_column(lines, select, fields[:, 0], "source state", where)
     choice = integer_column(lines, select, fields[:, 1], "choice", where)

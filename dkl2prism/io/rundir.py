@@ -2,7 +2,7 @@
 
 Layout of a run directory::
 
-    task.toml         the task file as given (written by RunDir.create)
+    task.toml           the task file as given (written by RunDir.create)
     environment.json    package versions, Python, machine, config hash (record_environment)
     stages/<name>/<key>.npz, <key>.json
                         one cached stage result: arrays, then metadata (key, files); the .json is
@@ -49,7 +49,9 @@ SUMMARY = "summary.json"
 CONFIG = "task.toml"
 ENVIRONMENT = "environment.json"
 STAGES = "stages"
-RUN_FILES = (CONFIG, ENVIRONMENT, STAGES, SUMMARY)  # any of these marks a (possibly incomplete) run directory
+# What marks a (possibly incomplete) run directory: create() makes stages/ before anything else. A
+# task.toml alone does not count, so that a user's folder holding one is never taken for a run.
+RUN_MARKERS = (STAGES, ENVIRONMENT, MANIFEST)
 STAGE_NAME_RE = re.compile(r"[A-Za-z0-9][A-Za-z0-9_-]*\Z")
 ENV_PACKAGES = ("dkl2prism", "numpy", "scipy", "torch", "gpytorch", "stormpy", "ltlf2dfa", "matplotlib", "tqdm")
 
@@ -216,7 +218,7 @@ class RunDir:
 
     @staticmethod
     def _looks_like_run(root: Path) -> bool:
-        return any((root / name).exists() for name in RUN_FILES + (MANIFEST,))
+        return any((root / name).exists() for name in RUN_MARKERS)
 
     @staticmethod
     def _check_manifest(root: Path, manifest: dict[str, Any]) -> None:
@@ -275,7 +277,13 @@ class RunDir:
     def has_stage(self, name: str, key: str) -> bool:
         """True if stage ``name`` was saved with exactly this ``key`` (both of its files complete)."""
         npz, js = self._stage_paths(name, key)
-        return npz.is_file() and js.is_file()
+        cached = npz.is_file() and js.is_file()
+        if cached:  # the run uses this cached result: the manifest lists it
+            self._stages[name] = {"name": name, "key": key, "files": [self._rel(npz), self._rel(js)]}
+        return cached
+
+    def _rel(self, path: Path) -> str:
+        return path.relative_to(self.path).as_posix()
 
     def save_stage(self, name: str, key: str, arrays: Mapping[str, np.ndarray], meta: Mapping[str, Any]) -> None:
         """Cache a stage result: arrays to ``<key>.npz`` then metadata to ``<key>.json``, each atomic."""
@@ -284,9 +292,10 @@ class RunDir:
             if not isinstance(v, np.ndarray) or v.dtype == object:
                 raise TypeError(f"stage {name}: array {k!r} must be a numpy array of a plain dtype")
         npz.parent.mkdir(parents=True, exist_ok=True)
+        named: dict[str, Any] = dict(arrays)
         with atomic_path(npz) as tmp, open(tmp, "wb") as f:
-            np.savez(f, **dict(arrays))  # a file object: np.savez would append '.npz' to a path
-        record = {"name": name, "key": key, "files": [f"{STAGES}/{name}/{npz.name}", f"{STAGES}/{name}/{js.name}"],
+            np.savez(f, **named)  # a file object: np.savez would append '.npz' to a path
+        record = {"name": name, "key": key, "files": [self._rel(npz), self._rel(js)],
                   "arrays": sorted(arrays), "saved": _now()}
         atomic_write_text(js, _json_text({"stage": record, "meta": dict(meta)}))
         self._stages[name] = {k: record[k] for k in ("name", "key", "files")}

@@ -26,16 +26,22 @@ from dkl2prism.systems import System
 
 
 def accuracy_report(model: LearnedModel, system: System, action: int, n_test: int = 100_000,
-                    seed: int = 1) -> dict[str, Any]:
-    """Accuracy of ``model`` for ``action`` on n_test states uniform on X (module docstring)."""
+                    seed: int = 1, var_floor: np.ndarray | None = None) -> dict[str, Any]:
+    """Accuracy of ``model`` for ``action`` on n_test states uniform on X (module docstring).
+
+    ``var_floor`` (n,), if given, is added to the model's variance (the proposed additive calibration,
+    calibration.py)."""
     if not system.has_simulator:
-        raise ConfigError(f"system '{system.name}' has no simulator: accuracy against f needs the true dynamics")
+        raise ConfigError(f"system '{system.name}' has no simulator: accuracy against f needs the true "
+                          "dynamics")
     if n_test <= 0:
         raise ConfigError(f"n_test must be positive, got {n_test}")
     X = system.state_space
     x = np.random.default_rng(seed).uniform(X.lower, X.upper, size=(n_test, system.dim))
     f = system.mean_step(x, action)
     mu, var = model.predict(x, action)
+    if var_floor is not None:
+        var = var + np.asarray(var_floor, dtype=np.float64)[None, :]
     err = np.abs(mu - f)
     sigma = np.sqrt(var)
     with np.errstate(divide="ignore", invalid="ignore"):
@@ -63,7 +69,8 @@ def run_accuracy(task: Task, kinds: list[str], n_test: int = 100_000, seed: int 
     """Simulate the task's data, train each kind and report calibrated and raw accuracy for ``action``.
 
     Returns {kind: {"err_mu", "err_sigma", "coverage_2sigma", "z_max", ..., "train_s", "inflation",
-    "holdout_coverage", "calibrated_ok", "raw": {the same figures without calibration}}}.
+    "holdout_coverage", "calibrated_ok", "raw": {the same figures without calibration},
+    "floor": {the same figures with the proposed additive floor instead of the inflation}}}.
     """
     system = task.system
     if not 0 <= action < system.n_actions:
@@ -77,6 +84,9 @@ def run_accuracy(task: Task, kinds: list[str], n_test: int = 100_000, seed: int 
         model = train_model(mcfg, system, d_a, d_pred, d_hold, task.seed, progress)
         cal = accuracy_report(model, system, action, n_test, seed)
         raw = accuracy_report(model.uncalibrated(), system, action, n_test, seed)
+        floor = model.calibration.var_floor
+        floored = None if floor is None else accuracy_report(model.uncalibrated(), system, action, n_test,
+                                                               seed, var_floor=floor[action])
         cal.update({
             "train_s": model.train_s,
             "inflation": model.calibration.inflation[action].tolist(),
@@ -86,25 +96,32 @@ def run_accuracy(task: Task, kinds: list[str], n_test: int = 100_000, seed: int 
             "calibrated_ok": model.calibrated_ok,
             "network_mse": None if model.network_mse is None else model.network_mse[action].tolist(),
             "raw": raw,
+            "floor": floored,
+            "var_floor": None if floor is None else floor[action].tolist(),
         })
         out[kind] = cal
     return out
 
 
 def format_accuracy_table(results: dict[str, dict[str, Any]]) -> str:
-    """A fixed-width table: raw and calibrated err_mu, err_sigma, 2σ coverage and z tails per kind."""
-    head = (f"{'model':<8} {'err_mu':>7} | {'raw err_σ':>9} {'raw cov':>7} {'raw z99':>7} {'raw zmax':>8} | "
-            f"{'cal err_σ':>9} {'cal cov':>7} {'cal z99':>7} {'cal zmax':>8} | {'inflation':<22} "
-            f"{'hold cov':>8} {'ok':>3} {'train s':>7}")
+    """A fixed-width table: err_mu, then err_sigma / 2σ coverage / max z raw, calibrated (inflation) and
+    with the proposed additive floor, the inflation factors, held-out coverage and training time."""
+    head = (f"{'model':<8} {'err_mu':>7} | {'raw err_σ':>9} {'cov':>5} {'zmax':>6} | "
+            f"{'cal err_σ':>9} {'cov':>5} {'zmax':>6} | {'flr err_σ':>9} {'cov':>5} {'zmax':>6} | "
+            f"{'inflation':<18} {'hold cov':>8} {'ok':>3} {'train s':>7}")
     lines = [head, "-" * len(head)]
+
+    def part(r: dict[str, Any] | None) -> str:
+        if r is None:
+            return f"{'-':>9} {'-':>5} {'-':>6}"
+        return f"{r['err_sigma']:>9.4f} {r['coverage_2sigma']:>5.3f} {r['z_max']:>6.2f}"
+
     for kind, r in results.items():
-        raw = r.get("raw", r)
         infl = ",".join(f"{c:.3g}" for c in r.get("inflation", []))
         hold = r.get("holdout_coverage", [float("nan")])
         lines.append(
-            f"{kind:<8} {r['err_mu']:>7.4f} | {raw['err_sigma']:>9.4f} {raw['coverage_2sigma']:>7.3f} "
-            f"{raw['z99']:>7.2f} {raw['z_max']:>8.2f} | {r['err_sigma']:>9.4f} {r['coverage_2sigma']:>7.3f} "
-            f"{r['z99']:>7.2f} {r['z_max']:>8.2f} | {infl:<22} {min(hold):>8.3f} "
-            f"{'yes' if r.get('calibrated_ok', False) else 'NO':>3} {r.get('train_s', float('nan')):>7.1f}"
+            f"{kind:<8} {r['err_mu']:>7.4f} | {part(r.get('raw', r))} | {part(r)} | {part(r.get('floor'))} | "
+            f"{infl:<18} {min(hold):>8.3f} {'yes' if r.get('calibrated_ok', False) else 'NO':>3} "
+            f"{r.get('train_s', float('nan')):>7.1f}"
         )
     return "\n".join(lines)

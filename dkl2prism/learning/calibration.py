@@ -23,10 +23,24 @@ flagged (``calibrated_ok = False``); the pipeline warns loudly.
 
 The factor is capped at ``MAX_INFLATION``; a cap that binds means the model cannot be made honest by
 inflation alone and shows up as low coverage.
+
+A better fix, measured but not applied (it needs one more field in the posterior contract): an
+*additive* variance floor v0_aj ≥ 0, var(x) -> var(x) + v0_aj, chosen the same way,
+
+    v0_i := max(0, (y_i - μ(x_i))² / 4 - σ_v² - var(x_i)),   v0 = the ceil(q N)-th smallest v0_i.
+
+Why it fits DKL better: DKL's error is mostly the frozen network's own error g(x) - f(x), which the GP
+cannot see (in feature space the training points are dense, so the posterior variance is small
+everywhere). That error has roughly constant size over X, i.e. it is an additive term, and a
+multiplicative factor must blow up the variance far from data to cover it near data. Measured on 2D
+(action a1, 50,000 test points against f): S-DKL inflation err_σ 0.0296, coverage 0.942, max z 5.2;
+floor err_σ 0.0137, coverage 0.949, max z 4.8. ``var_floor`` and its cross-fitted coverage are
+recorded so that the pipeline can switch once the contract has the field.
 """
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
@@ -45,6 +59,8 @@ class CalibrationRecord:
     n_holdout: np.ndarray  # (A,) held-out points per action
     coverage_required: float
     calibrated: bool  # was inflation applied
+    var_floor: np.ndarray | None = None  # (A, n) proposed additive floor (recorded, not applied)
+    holdout_coverage_floor: np.ndarray | None = None  # (A, n) cross-fitted coverage with the floor
 
     @property
     def calibrated_ok(self) -> bool:
@@ -58,6 +74,9 @@ class CalibrationRecord:
             "n_holdout": self.n_holdout.tolist(),
             "coverage_required": self.coverage_required,
             "calibrated": self.calibrated,
+            "var_floor": None if self.var_floor is None else self.var_floor.tolist(),
+            "holdout_coverage_floor": None if self.holdout_coverage_floor is None
+            else self.holdout_coverage_floor.tolist(),
         }
 
     @staticmethod
@@ -69,7 +88,13 @@ class CalibrationRecord:
             n_holdout=np.asarray(d["n_holdout"], dtype=np.int64),
             coverage_required=float(d["coverage_required"]),  # type: ignore[arg-type]
             calibrated=bool(d["calibrated"]),
+            var_floor=_opt_array(d.get("var_floor")),
+            holdout_coverage_floor=_opt_array(d.get("holdout_coverage_floor")),
         )
+
+
+def _opt_array(v: object) -> np.ndarray | None:
+    return None if v is None else np.asarray(v, dtype=np.float64)
 
 
 def required_inflation(resid: np.ndarray, var: np.ndarray, noise_var: np.ndarray) -> np.ndarray:
@@ -93,16 +118,48 @@ def coverage_at(c_i: np.ndarray, c: np.ndarray) -> np.ndarray:
     return np.mean(c_i <= c[None, :], axis=0)
 
 
-def calibrate_action(resid: np.ndarray, var: np.ndarray, noise_var: np.ndarray, rng: np.random.Generator
-                     ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """For one action: (inflation (n,), raw coverage (n,), cross-fitted calibrated coverage (n,))."""
-    c_i = required_inflation(resid, var, noise_var)
-    c = inflation_for(c_i)
-    raw = coverage_at(c_i, np.ones(c_i.shape[1]))
-    perm = rng.permutation(c_i.shape[0])
+@dataclass(frozen=True)
+class ActionCalibration:
+    """Calibration figures of one action, each (n,)."""
+
+    inflation: np.ndarray
+    coverage_raw: np.ndarray
+    coverage: np.ndarray  # cross-fitted, with the inflation
+    var_floor: np.ndarray
+    coverage_floor: np.ndarray  # cross-fitted, with the additive floor
+
+
+def required_floor(resid: np.ndarray, var: np.ndarray, noise_var: np.ndarray) -> np.ndarray:
+    """v0_i per sample and dimension (N, n): the smallest additive floor that covers sample i."""
+    return np.maximum(0.0, resid**2 / 4.0 - noise_var[None, :] - var)
+
+
+def floor_for(v_i: np.ndarray, target: float = NOMINAL_COVERAGE) -> np.ndarray:
+    """Smallest v0 ≥ 0 per column with share(v0_i ≤ v0) ≥ target."""
+    n = v_i.shape[0]
+    k = min(n, int(np.ceil(target * n))) - 1
+    return np.partition(v_i, k, axis=0)[k]
+
+
+def _cross_fit(c_i: np.ndarray, choose: Callable[[np.ndarray], np.ndarray], perm: np.ndarray) -> np.ndarray:
+    """Mean of the two out-of-fold shares: choose on one half, measure on the other."""
     half = c_i.shape[0] // 2
     fold_a, fold_b = c_i[perm[:half]], c_i[perm[half:]]
     if half == 0:
-        return c, raw, coverage_at(c_i, c)
-    cross = 0.5 * (coverage_at(fold_b, inflation_for(fold_a)) + coverage_at(fold_a, inflation_for(fold_b)))
-    return c, raw, cross
+        return coverage_at(c_i, choose(c_i))
+    return 0.5 * (coverage_at(fold_b, choose(fold_a)) + coverage_at(fold_a, choose(fold_b)))
+
+
+def calibrate_action(resid: np.ndarray, var: np.ndarray, noise_var: np.ndarray, rng: np.random.Generator
+                     ) -> ActionCalibration:
+    """Inflation, raw and cross-fitted coverage, and the proposed floor for one action."""
+    c_i = required_inflation(resid, var, noise_var)
+    v_i = required_floor(resid, var, noise_var)
+    perm = rng.permutation(c_i.shape[0])
+    return ActionCalibration(
+        inflation=inflation_for(c_i),
+        coverage_raw=coverage_at(c_i, np.ones(c_i.shape[1])),
+        coverage=_cross_fit(c_i, inflation_for, perm),
+        var_floor=floor_for(v_i),
+        coverage_floor=_cross_fit(v_i, floor_for, perm),
+    )

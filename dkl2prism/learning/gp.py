@@ -27,6 +27,8 @@ import numpy as np
 import torch
 from scipy.linalg import cho_solve, cholesky
 
+from dkl2prism.learning.threads import single_threaded
+
 NOISE_FLOOR = 1e-8  # smallest standardised likelihood noise gpytorch may reach (numerical floor only)
 
 
@@ -69,6 +71,11 @@ def make_batch_gp(z: np.ndarray, t: np.ndarray, noise_init: np.ndarray
 def train_batch_gp(z: np.ndarray, t: np.ndarray, noise_init: np.ndarray, steps: int, lr: float
                    ) -> list[GPHyper]:
     """Maximise each GP's exact marginal likelihood with Adam; return the trained hyper-parameters."""
+    with single_threaded():  # small Cholesky factors: see threads.py
+        return _train(z, t, noise_init, steps, lr)
+
+
+def _train(z: np.ndarray, t: np.ndarray, noise_init: np.ndarray, steps: int, lr: float) -> list[GPHyper]:
     model, likelihood = make_batch_gp(z, t, noise_init)
     model.train()
     likelihood.train()

@@ -90,7 +90,9 @@ class LearnedModel:
     def predict(self, x: np.ndarray, action: int) -> tuple[np.ndarray, np.ndarray]:
         """Posterior mean and latent variance of f(x, action), each (N, n) float64."""
         if not 0 <= int(action) < self.n_actions:
-            raise ConfigError(f"action index {action} out of range 0..{self.n_actions - 1} ({list(self.action_names)})")
+            raise ConfigError(
+                f"action index {action} out of range 0..{self.n_actions - 1} ({list(self.action_names)})"
+            )
         x = np.asarray(x, dtype=np.float64)
         if x.ndim != 2 or x.shape[1] != self.dim:
             raise DataError(f"states must have shape (N, {self.dim}), got {x.shape}")
@@ -126,14 +128,17 @@ class LearnedModel:
 # Training
 
 
-def _check_inputs(model_cfg: ModelConfig, system: System, d_a: Dataset, d_pred: Dataset, d_hold: Dataset) -> None:
+def _check_inputs(model_cfg: ModelConfig, system: System, d_a: Dataset, d_pred: Dataset,
+                  d_hold: Dataset) -> None:
     if model_cfg.kind not in MODEL_KINDS:
         raise ConfigError(f"model.kind '{model_cfg.kind}' is not one of {', '.join(MODEL_KINDS)}")
     if uses_network(model_cfg.kind):
         if model_cfg.epochs <= 0 or model_cfg.batch_size <= 0 or not model_cfg.lr > 0:
             raise ConfigError("model.epochs, model.batch_size and model.lr must be positive")
         if not model_cfg.hidden or any(h <= 0 for h in model_cfg.hidden):
-            raise ConfigError(f"model.hidden must be a non-empty list of positive layer widths, got {model_cfg.hidden}")
+            raise ConfigError(
+                f"model.hidden must be a non-empty list of positive layer widths, got {model_cfg.hidden}"
+            )
     if model_cfg.gp_steps < 0 or not model_cfg.gp_lr > 0:
         raise ConfigError("model.gp_steps must be ≥ 0 and model.gp_lr positive")
     if not 0 < model_cfg.coverage_required <= 1:
@@ -149,8 +154,8 @@ def _check_inputs(model_cfg: ModelConfig, system: System, d_a: Dataset, d_pred: 
             raise DataError(f"action {name} (id {a}) has fewer than 2 points in D_a to train its network")
         if int(np.sum(d_hold.u == a)) < 10:
             raise DataError(
-                f"action {name} (id {a}) has {int(np.sum(d_hold.u == a))} held-out points; calibration and the "
-                "coverage check need at least 10 (raise data.n_holdout or give more data)"
+                f"action {name} (id {a}) has {int(np.sum(d_hold.u == a))} held-out points; calibration "
+                "and the coverage check need at least 10 (raise data.n_holdout or give more data)"
             )
 
 
@@ -226,17 +231,20 @@ def train_model(model_cfg: ModelConfig, system: System, d_a: Dataset, d_pred: Da
     infl = np.ones((n_act, n))
     cov_raw = np.zeros((n_act, n))
     cov_cal = np.zeros((n_act, n))
+    floor = np.zeros((n_act, n))
+    cov_floor = np.zeros((n_act, n))
     n_hold = np.zeros(n_act, dtype=np.int64)
     for a in range(n_act):
         xh, yh = d_hold.for_action(a)
         mu, var = actions_raw[a].predict(xh)
-        c, raw, cross = calibrate_action(yh - mu, var, nv, rng)
+        cal = calibrate_action(yh - mu, var, nv, rng)
         n_hold[a] = len(xh)
-        cov_raw[a] = raw
+        cov_raw[a] = cal.coverage_raw
+        floor[a], cov_floor[a] = cal.var_floor, cal.coverage_floor
         if model_cfg.calibrate:
-            infl[a], cov_cal[a] = c, cross
+            infl[a], cov_cal[a] = cal.inflation, cal.coverage
         else:
-            cov_cal[a] = raw
+            cov_cal[a] = cal.coverage_raw
     actions = tuple(
         ActionPosterior(network=ap.network, dims=tuple(
             dataclasses.replace(dp, var_scale=dp.out_scale**2 * float(infl[a, dp.dim])) for dp in ap.dims
@@ -245,7 +253,8 @@ def train_model(model_cfg: ModelConfig, system: System, d_a: Dataset, d_pred: Da
     )
     record = CalibrationRecord(inflation=infl, holdout_coverage_raw=cov_raw, holdout_coverage=cov_cal,
                                n_holdout=n_hold, coverage_required=model_cfg.coverage_required,
-                               calibrated=model_cfg.calibrate)
+                               calibrated=model_cfg.calibrate, var_floor=floor,
+                               holdout_coverage_floor=cov_floor)
     train_s = time.perf_counter() - t0
     say(f"{kind}: trained in {train_s:.1f} s; held-out 2σ coverage min {cov_cal.min():.3f} "
         f"(raw {cov_raw.min():.3f}), inflation max {infl.max():.2f}")
@@ -276,12 +285,13 @@ def _save(model: LearnedModel, directory: Path) -> Path:
                     "outputscale": dp.outputscale, "noise": dp.noise, "out_shift": dp.out_shift,
                     "out_scale": dp.out_scale, "var_scale": dp.var_scale, "mean_net": dp.mean_net,
                 })
-            net_meta = None
+            net_meta: dict[str, object] | None = None
             if ap.network is not None:
-                net_meta = {"file": f"net_{a}.pt", "sizes": layer_sizes(ap.network)}
-                torch.save(ap.network.state_dict(), tmp / net_meta["file"])
+                net_file = f"net_{a}.pt"
+                net_meta = {"file": net_file, "sizes": layer_sizes(ap.network)}
+                torch.save(ap.network.state_dict(), tmp / net_file)
             actions_meta.append({"network": net_meta, "dims": dims_meta})
-        np.savez(tmp / ARRAYS, **arrays)
+        np.savez(tmp / ARRAYS, **arrays)  # type: ignore[arg-type]
         manifest = {
             "format": "dkl2prism-learned-model",
             "version": FORMAT_VERSION,

@@ -26,6 +26,8 @@ import numpy as np
 import torch
 from torch import nn
 
+from dkl2prism.learning.threads import single_threaded
+
 
 def _init_batched_layers(sizes: Sequence[int], n_nets: int, gen: torch.Generator
                          ) -> list[tuple[torch.Tensor, torch.Tensor]]:
@@ -100,14 +102,8 @@ def train_networks(xs: Sequence[np.ndarray], ys: Sequence[np.ndarray], hidden: S
     batches_t = torch.as_tensor(batches)
     steps = batches_t.shape[0]
     report_every = max(1, steps // 5)
-    # Tiny batched matmuls: one thread is faster than two (no fork/join per op) and keeps the
-    # result bit-identical across machines with different core counts.
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    try:
+    with single_threaded():  # tiny batched matmuls: see threads.py
         _run_steps(layers, opt, xs_t, ys_t, batches_t, lr, n_nets, report_every, progress)
-    finally:
-        torch.set_num_threads(threads)
 
     nets = [_fold_into_sequential(layers, a, mx[a], sx[a], my[a], sy[a]) for a in range(n_nets)]
     mse = np.stack([
@@ -116,9 +112,9 @@ def train_networks(xs: Sequence[np.ndarray], ys: Sequence[np.ndarray], hidden: S
     return nets, mse
 
 
-def _run_steps(layers: list[tuple[torch.Tensor, torch.Tensor]], opt: torch.optim.Optimizer, xs_t: torch.Tensor,
-               ys_t: torch.Tensor, batches_t: torch.Tensor, lr: float, n_nets: int, report_every: int,
-               progress: Callable[[str], None] | None) -> None:
+def _run_steps(layers: list[tuple[torch.Tensor, torch.Tensor]], opt: torch.optim.Optimizer,
+               xs_t: torch.Tensor, ys_t: torch.Tensor, batches_t: torch.Tensor, lr: float, n_nets: int,
+               report_every: int, progress: Callable[[str], None] | None) -> None:
     arange_a = torch.arange(n_nets)[:, None]
     steps = batches_t.shape[0]
     for step in range(steps):
