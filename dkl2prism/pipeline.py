@@ -143,6 +143,13 @@ def synthesize_round(
     with rep.stage("synthesis", f"Storm robust synthesis (precision {task.synthesis.precision:g})"):
         result = synthesize(product, precision=task.synthesis.precision)
     strategy, p_lo, p_hi = result.dense_tables(product, partition.n_cells, dfa.n_states)
+    # Pairs whose DFA state has already decided the run are merged into the accept/reject sinks of
+    # the product; their values are exact: 1 once accepted, 0 once rejected.
+    acc = np.asarray(dfa.accepting, dtype=bool)
+    rej = np.asarray(dfa.rejecting, dtype=bool)
+    p_lo, p_hi = p_lo.copy(), p_hi.copy()
+    p_lo[:, acc], p_hi[:, acc] = 1.0, 1.0
+    p_lo[:, rej], p_hi[:, rej] = 0.0, 0.0
     letters = cell_letters(partition, dfa)
     tables = StrategyTables(
         partition=partition, action_names=task.system.action_names, dfa_delta=np.asarray(dfa.delta),

@@ -7,6 +7,7 @@ import time
 from collections.abc import Iterator
 from contextlib import contextmanager
 from dataclasses import dataclass, field
+from typing import TextIO
 
 
 @dataclass
@@ -16,18 +17,18 @@ class Reporter:
     quiet: bool = False
     verbose: bool = False
     timings: dict[str, float] = field(default_factory=dict)
-    stream: object = field(default=sys.stderr)
+    stream: TextIO = field(default_factory=lambda: sys.stderr)
 
     def info(self, msg: str) -> None:
         if not self.quiet:
-            print(msg, file=self.stream, flush=True)  # type: ignore[arg-type]
+            print(msg, file=self.stream, flush=True)
 
     def debug(self, msg: str) -> None:
         if self.verbose and not self.quiet:
-            print(f"  {msg}", file=self.stream, flush=True)  # type: ignore[arg-type]
+            print(f"  {msg}", file=self.stream, flush=True)
 
     def warn(self, msg: str) -> None:
-        print(f"WARNING: {msg}", file=self.stream, flush=True)  # type: ignore[arg-type]
+        print(f"WARNING: {msg}", file=self.stream, flush=True)
 
     @contextmanager
     def stage(self, name: str, what: str, *, cached: bool = False) -> Iterator[None]:

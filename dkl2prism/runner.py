@@ -185,18 +185,65 @@ def _abstract_and_solve(task: Task, rd: Any, rep: Reporter, model: Any, partitio
         relaxations, cb = timed("posterior_bounds", f"bounds for {plan.n_new} new cells",
                                 lambda: bounds_for_refined(model, prev, plan))
         timings.setdefault("relaxation", 0.0)
-    imdp = timed("transitions", f"transition intervals ({len(model.actions)} actions × {partition.n_cells} cells)",
-                 lambda: pl.abstract(task, partition, cb, rep))
+    imdp_key = _hash("imdp", part_key, cb.mean_lo, cb.mean_hi, cb.var_lo, cb.var_hi,
+                     dataclasses.asdict(task.abstraction), task.system.noise_var)
+    if rd.has_stage("imdp", imdp_key):
+        with rep.stage("transitions", "transition intervals" + tag, cached=True):
+            arrays, meta = rd.load_stage("imdp", imdp_key)
+            imdp = _imdp_from_arrays(arrays, meta)
+        timings["transitions"] = 0.0
+    else:
+        imdp = timed("transitions", f"transition intervals ({len(model.actions)} actions × {partition.n_cells} "
+                                    "cells)", lambda: pl.abstract(task, partition, cb, rep))
+        rd.save_stage("imdp", imdp_key, *_imdp_to_arrays(imdp))
     rep.debug(f"IMDP: {imdp.n_states} states, {imdp.n_rows} rows, {imdp.n_transitions} transitions")
-    t0 = time.perf_counter()
-    tables, n_product = pl.synthesize_round(task, partition, imdp, dfa, rep)
-    timings["product_and_synthesis"] = time.perf_counter() - t0
-    timings["product"] = rep.timings.get("product", 0.0)
-    timings["synthesis"] = rep.timings.get("synthesis", 0.0)
+    synth_key = _hash("synthesis", imdp_key, task.formula, dataclasses.asdict(task.synthesis))
+    before = dict(rep.timings)
+    if rd.has_stage("synthesis", synth_key):
+        with rep.stage("synthesis", "product and Storm synthesis" + tag, cached=True):
+            arrays, meta = rd.load_stage("synthesis", synth_key)
+        tables = StrategyTables(
+            partition=partition, action_names=task.system.action_names, dfa_delta=np.asarray(dfa.delta),
+            dfa_initial=int(dfa.initial), dfa_accepting=np.asarray(dfa.accepting, dtype=bool),
+            dfa_rejecting=np.asarray(dfa.rejecting, dtype=bool), cell_letter=pl.cell_letters(partition, dfa),
+            strategy=arrays["strategy"], p_lo=arrays["p_lo"], p_hi=arrays["p_hi"],
+        )
+        n_product = int(meta["product_states"])
+    else:
+        tables, n_product = pl.synthesize_round(task, partition, imdp, dfa, rep)
+        rd.save_stage("synthesis", synth_key, {"strategy": tables.strategy, "p_lo": tables.p_lo,
+                                               "p_hi": tables.p_hi}, {"product_states": n_product})
+    timings["product"] = rep.timings.get("product", 0.0) - before.get("product", 0.0)
+    timings["synthesis"] = rep.timings.get("synthesis", 0.0) - before.get("synthesis", 0.0)
     summary = pl.round_summary(task, partition, imdp, tables, n_product, dfa, timings)
     rep.info(f"  round {index}: {summary['states']} states, Q^yes {100 * summary['q_yes']:.2f} %, "
              f"Q^no {100 * summary['q_no']:.2f} %, Q^? {100 * summary['q_maybe']:.2f} %")
     return pl.Round(index, partition, cb, relaxations, imdp, tables, summary)
+
+
+def _imdp_to_arrays(imdp: Any) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
+    arrays = {name: getattr(imdp, name) for name in ("row_group", "row_action", "row_ptr", "col", "lo", "hi")}
+    for i, lab in enumerate(imdp.labels):
+        arrays[f"label_{i}"] = lab
+    if imdp.cell_lower is not None:
+        arrays["cell_lower"], arrays["cell_upper"] = imdp.cell_lower, imdp.cell_upper
+    meta = {"n_states": imdp.n_states, "action_names": list(imdp.action_names),
+            "propositions": list(imdp.propositions), "n_cells": imdp.n_cells,
+            "special_states": dict(imdp.special_states)}
+    return arrays, meta
+
+
+def _imdp_from_arrays(arrays: dict[str, np.ndarray], meta: dict[str, Any]) -> Any:
+    from dkl2prism.imdp import IMDP
+
+    props = tuple(meta["propositions"])
+    return IMDP(
+        n_states=int(meta["n_states"]), action_names=tuple(meta["action_names"]), row_group=arrays["row_group"],
+        row_action=arrays["row_action"], row_ptr=arrays["row_ptr"], col=arrays["col"], lo=arrays["lo"],
+        hi=arrays["hi"], propositions=props, labels=tuple(arrays[f"label_{i}"] for i in range(len(props))),
+        n_cells=int(meta["n_cells"]), special_states={k: int(v) for k, v in meta["special_states"].items()},
+        cell_lower=arrays.get("cell_lower"), cell_upper=arrays.get("cell_upper"),
+    )
 
 
 def _calibration_warning(task: Task, model: Any, rep: Reporter) -> None:

@@ -357,10 +357,25 @@ def test_calibration_raises_heldout_coverage(sys2d, paper_models):
     assert m.calibrated_ok == m.calibration.calibrated_ok
 
 
-def test_uncalibrated_model_flagged(sys2d, paper_splits):
-    """With calibration off, an over-confident S-DKL is flagged (calibrated_ok False, raw numbers kept)."""
-    cfg = ModelConfig(kind="s-dkl", hidden=(64, 64), epochs=150, gp_steps=150, gp_lr=0.1, calibrate=False)
-    m = train_model(cfg, sys2d, *paper_splits, seed=0)
+def test_uncalibrated_model_flagged(sys2d, splits, paper_models):
+    """With calibration off nothing is inflated and the flag reads the raw coverage; the paper-size S-DKL's
+    raw coverage is below 0.93, so without calibration it would be flagged."""
+    m = train_model(dataclasses.replace(FAST, calibrate=False), sys2d, *splits, seed=0)
     assert np.all(m.calibration.inflation == 1.0)
     assert np.array_equal(m.calibration.holdout_coverage, m.calibration.holdout_coverage_raw)
-    assert not m.calibrated_ok
+    assert m.calibrated_ok == bool(np.all(m.calibration.holdout_coverage_raw >= FAST.coverage_required))
+    raw = paper_models["s-dkl"].uncalibrated()
+    assert not raw.calibrated_ok and raw.calibration.holdout_coverage.min() < 0.93
+
+
+def test_run_accuracy_variants_agree_with_accuracy_report(sys2d, paper_models):
+    """The calibrated figures equal accuracy_report on the calibrated model (one shared prediction)."""
+    from dkl2prism.learning.accuracy import _figures, _test_points
+
+    m = paper_models["s-dkl"]
+    x, f = _test_points(sys2d, 2, 3000, 4)
+    mu, var = m.uncalibrated().predict(x, 2)
+    direct = accuracy_report(m, sys2d, 2, 3000, 4)
+    derived = _figures(m, 2, mu, var * m.calibration.inflation[2][None, :], f)
+    for key in ("err_mu", "err_sigma", "coverage_2sigma", "z_max"):
+        assert derived[key] == pytest.approx(direct[key], rel=1e-9)

@@ -195,18 +195,19 @@ def _as_array(x: object) -> np.ndarray:
 def _relu_lines(
     l: torch.Tensor, u: torch.Tensor, lower_slope: str
 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-    """(s_up, t_up, s_lo) with s_lo z <= relu(z) <= s_up z + t_up for z in [l, u], per neuron."""
-    active = l >= 0
-    unstable = (l < 0) & (u > 0)
-    width = torch.where(unstable, u - l, torch.ones_like(u))
-    chord = torch.where(unstable, u / width, torch.zeros_like(u))
-    s_up = torch.where(active, torch.ones_like(u), chord)
-    t_up = torch.where(unstable, -l * chord, torch.zeros_like(u))
-    if lower_slope == "adaptive":  # the lower line closer to relu on the larger part of [l, u]
-        s_lo_unstable = (u >= -l).to(u.dtype)
-    else:  # parallel to the upper line
-        s_lo_unstable = chord
-    s_lo = torch.where(active, torch.ones_like(u), torch.where(unstable, s_lo_unstable, torch.zeros_like(u)))
+    """(s_up, t_up, s_lo) with s_lo z <= relu(z) <= s_up z + t_up for z in [l, u], per neuron.
+
+    With u+ = max(u, 0), l- = min(l, 0): the chord slope s_up = u+ / (u+ - l-) is 1 when active (l >= 0),
+    0 when inactive (u <= 0) and u / (u - l) when unstable, and t_up = -l- s_up is zero unless unstable,
+    so one formula covers all three regimes (written without branches: torch.where/ones_like are slow).
+    The adaptive lower slope [u >= -l] is 1 when active and 0 when inactive (or l = u = 0, where either
+    is exact).
+    """
+    up = u.clamp(min=0)
+    ln = l.clamp(max=0)
+    s_up = up / (up - ln).clamp(min=1e-300)
+    t_up = -ln * s_up
+    s_lo = (u >= -l).to(u.dtype) if lower_slope == "adaptive" else s_up
     return s_up, t_up, s_lo
 
 

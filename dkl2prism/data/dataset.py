@@ -181,7 +181,8 @@ def load_data_file(path: str | Path, state_dim: int) -> Dataset:
         r = int(np.argmax(~finite.all(axis=1)))
         c = int(np.argmax(~finite[r]))
         raise DataError(
-            f"{p}: row {line_no[r]} (line {line_no[r]} of the file, header included), column {c + 1} is NaN or infinite "
+            f"{p}: row {line_no[r]} (line {line_no[r]} of the file, header included), column {c + 1} "
+            "is NaN or infinite "
             f"({int((~finite.all(axis=1)).sum())} such rows); remove or repair them"
         )
     return Dataset(arr[:, :state_dim], arr[:, state_dim], arr[:, state_dim + 1:], source=str(p))

@@ -310,15 +310,20 @@ def parse_fields(block: np.ndarray, punctuation: bytes, pattern: Sequence[int], 
         names = np.ascontiguousarray(window).view(f"S{width}").ravel()
         blanked[idx[inside]] = ord(" ")  # the names are not numbers: blank them out of the numeric text
         T -= 1
-    ints = [_digits(blanked, filled, field_at.reshape(L, -1)[:, j]) for j in range(leading_ints)]
+    if leading_ints:
+        field_end = np.flatnonzero(filled & ~np.append(filled[1:], False))  # last byte of each field
+        length = (field_end - field_at).reshape(L, -1) + 1
+    ints = [_digits(blanked, field_at.reshape(L, -1)[:, j], length[:, j]) for j in range(leading_ints)]
     T -= leading_ints
     text = blanked.tobytes()
+    values = np.zeros(0)
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")  # numpy warns when it stops at a bad number: we check the count
         try:
-            values = np.fromstring(text, dtype=np.float64, sep=" ")
+            if T:
+                values = np.fromstring(text, dtype=np.float64, sep=" ")
         except ValueError:
-            values = np.zeros(0)
+            pass
     if values.size != L * T:
         for k, tok in enumerate(text.split()):
             try:
@@ -332,23 +337,26 @@ def parse_fields(block: np.ndarray, punctuation: bytes, pattern: Sequence[int], 
     return values, names
 
 
-def _digits(blanked: np.ndarray, filled: np.ndarray, start: np.ndarray, width: int = 19) -> np.ndarray:
-    """The non-negative integers whose decimal digits start at ``start``; blanks them in ``blanked``.
+def _digits(blanked: np.ndarray, start: np.ndarray, length: np.ndarray) -> np.ndarray:
+    """The non-negative integers written at ``start`` (``length`` bytes each); blanks them in ``blanked``.
 
     value = sum_k d_k 10^(len-1-k) over the field's digits d_0 .. d_{len-1} (len <= 18: exact in int64).
     """
-    idx = np.minimum(start[:, None] + np.arange(width), len(blanked) - 1)
-    inside = filled[idx]
-    inside &= np.logical_and.accumulate(inside, axis=1)  # the field ends at its first blank
-    length = inside.sum(axis=1)
+    width = int(length.max()) if len(length) else 1
+    if width > 18:
+        i = int(np.argmax(length > 18))
+        raise LineError(i, f"index field of {length[i]} characters is too long")
+    offset = np.arange(width)
+    inside = offset < length[:, None]
+    idx = np.where(inside, start[:, None] + offset, start[:, None])
     d = blanked[idx].astype(np.int64) - ord("0")
-    bad = (length >= width) | np.any(inside & ((d < 0) | (d > 9)), axis=1)
+    bad = np.any(inside & ((d < 0) | (d > 9)), axis=1)
     if bad.any():
         i = int(np.argmax(bad))
-        text = blanked[idx[i][inside[i]]].tobytes().decode(errors="replace")
+        text = blanked[start[i] : start[i] + length[i]].tobytes().decode(errors="replace")
         raise LineError(i, f"{text!r} is not an integer (expected a non-negative index)")
-    power = length[:, None] - 1 - np.arange(width)
-    value = np.where(inside, d * 10 ** np.maximum(power, 0), 0).sum(axis=1)
+    power = np.maximum(length[:, None] - 1 - offset, 0)
+    value = (np.where(inside, d, 0) * 10**power).sum(axis=1)
     blanked[idx[inside]] = ord(" ")
     return value
 

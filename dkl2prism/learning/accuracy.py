@@ -36,12 +36,21 @@ def accuracy_report(model: LearnedModel, system: System, action: int, n_test: in
                           "dynamics")
     if n_test <= 0:
         raise ConfigError(f"n_test must be positive, got {n_test}")
-    X = system.state_space
-    x = np.random.default_rng(seed).uniform(X.lower, X.upper, size=(n_test, system.dim))
-    f = system.mean_step(x, action)
+    x, f = _test_points(system, action, n_test, seed)
     mu, var = model.predict(x, action)
     if var_floor is not None:
         var = var + np.asarray(var_floor, dtype=np.float64)[None, :]
+    return _figures(model, action, mu, var, f)
+
+
+def _test_points(system: System, action: int, n_test: int, seed: int) -> tuple[np.ndarray, np.ndarray]:
+    X = system.state_space
+    x = np.random.default_rng(seed).uniform(X.lower, X.upper, size=(n_test, system.dim))
+    return x, system.mean_step(x, action)
+
+
+def _figures(model: LearnedModel, action: int, mu: np.ndarray, var: np.ndarray, f: np.ndarray
+             ) -> dict[str, Any]:
     err = np.abs(mu - f)
     sigma = np.sqrt(var)
     with np.errstate(divide="ignore", invalid="ignore"):
@@ -50,7 +59,7 @@ def accuracy_report(model: LearnedModel, system: System, action: int, n_test: in
     return {
         "action": int(action),
         "action_name": model.action_names[action],
-        "n_test": int(n_test),
+        "n_test": int(mu.shape[0]),
         "err_mu": float(np.max(np.linalg.norm(mu - f, axis=1))),
         "err_sigma": float(np.max(np.sqrt(np.sum(var, axis=1)))),
         "mean_err_mu": float(np.mean(np.linalg.norm(mu - f, axis=1))),
@@ -82,11 +91,13 @@ def run_accuracy(task: Task, kinds: list[str], n_test: int = 100_000, seed: int 
     for kind in kinds:
         mcfg = dataclasses.replace(task.with_model_kind(kind).model, calibrate=True)
         model = train_model(mcfg, system, d_a, d_pred, d_hold, task.seed, progress)
-        cal = accuracy_report(model, system, action, n_test, seed)
-        raw = accuracy_report(model.uncalibrated(), system, action, n_test, seed)
+        # One prediction serves all three variants: they differ only in the variance's scale or floor.
+        x, f = _test_points(system, action, n_test, seed)
+        mu, var_raw = model.uncalibrated().predict(x, action)
+        raw = _figures(model, action, mu, var_raw, f)
+        cal = _figures(model, action, mu, var_raw * model.calibration.inflation[action][None, :], f)
         floor = model.calibration.var_floor
-        floored = None if floor is None else accuracy_report(model.uncalibrated(), system, action, n_test,
-                                                               seed, var_floor=floor[action])
+        floored = None if floor is None else _figures(model, action, mu, var_raw + floor[action][None, :], f)
         cal.update({
             "train_s": model.train_s,
             "inflation": model.calibration.inflation[action].tolist(),
