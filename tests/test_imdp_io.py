@@ -398,3 +398,23 @@ def test_paper_scale_write_and_read(tmp_path: Path) -> None:
     print(f"\n{m.n_transitions} transitions: write_drn {t1 - t0:.1f} s, read_drn {t2 - t1:.1f} s, "
           f"write_prism {t3 - t2:.1f} s")
     assert_same_imdp(m, back)
+
+
+@needs_storm
+def test_storm_checks_our_labels_with_hand_computed_values(tmp_path: Path) -> None:
+    # cell 1: action a goes to goal w.p. [0.6, 0.8] (else outside), b loops or leaves -> V(1) = 0.6;
+    # cell 0: a = 0:[.1,.3] 1:[.5,.8] out:[.1,.2] (robust 0.3/0.7), b = 1:[.3,.5] goal:[.5,.7] (robust
+    # 0.5*0.6 + 0.5*1 = 0.8) -> V(0) = 0.8; goal = 1 (it is labelled); outside = 0.
+    m = IMDP(n_states=4, action_names=("a", "b"), row_group=np.array([0, 2, 4, 5, 6]),
+             row_action=np.array([0, 1, 0, 1, 0, SINK_ACTION]), row_ptr=np.array([0, 3, 5, 7, 9, 10, 11]),
+             col=np.array([0, 1, 3, 1, 2, 2, 3, 1, 3, 2, 3]),
+             lo=np.array([0.1, 0.5, 0.1, 0.3, 0.5, 0.6, 0.2, 0.5, 0.2, 1, 1.0]),
+             hi=np.array([0.3, 0.8, 0.2, 0.5, 0.7, 0.8, 0.4, 0.8, 0.5, 1, 1.0]),
+             propositions=("goal",), labels=(np.array([2]),), n_cells=3, special_states={"outside": 3})
+    sm = stormpy.build_model_from_drn[stormpy.Interval](write_drn(m, tmp_path / "m.drn"))
+    prop = stormpy.parse_properties('Pmax=? [F "goal"]')[0]
+    res = stormpy.model_checking(sm, prop, uncertainty_resolution_mode=stormpy.UncertaintyResolutionMode.ROBUST)
+    assert [res.get_value(s) for s in range(4)] == pytest.approx([0.8, 0.6, 1.0, 0.0], abs=1e-5)
+    prop = stormpy.parse_properties('Pmax=? [F "outside"]')[0]
+    res = stormpy.model_checking(sm, prop, uncertainty_resolution_mode=stormpy.UncertaintyResolutionMode.ROBUST)
+    assert res.get_value(3) == pytest.approx(1.0)

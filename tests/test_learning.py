@@ -14,7 +14,7 @@ from torch import nn
 
 from dkl2prism.config import MODEL_KINDS, ModelConfig
 from dkl2prism.data import simulate, split_for_task
-from dkl2prism.errors import ConfigError, DataError, RunDirError
+from dkl2prism.errors import CalibrationWarning, ConfigError, DataError, RunDirError
 from dkl2prism.learning import accuracy_report, format_accuracy_table, load_model, train_model
 from dkl2prism.learning.calibration import (
     calibrate_action,
@@ -366,6 +366,10 @@ def test_uncalibrated_model_flagged(sys2d, splits, paper_models):
     assert m.calibrated_ok == bool(np.all(m.calibration.holdout_coverage_raw >= FAST.coverage_required))
     raw = paper_models["s-dkl"].uncalibrated()
     assert not raw.calibrated_ok and raw.calibration.holdout_coverage.min() < 0.93
+    assert raw.calibration_summary().startswith("WARNING")
+    with pytest.warns(CalibrationWarning, match="over-confident"):
+        raw.warn_if_uncalibrated()
+    assert not paper_models["s-dkl"].calibration_summary().startswith("WARNING")
 
 
 def test_run_accuracy_variants_agree_with_accuracy_report(sys2d, paper_models):
@@ -379,3 +383,14 @@ def test_run_accuracy_variants_agree_with_accuracy_report(sys2d, paper_models):
     derived = _figures(m, 2, mu, var * m.calibration.inflation[2][None, :], f)
     for key in ("err_mu", "err_sigma", "coverage_2sigma", "z_max"):
         assert derived[key] == pytest.approx(direct[key], rel=1e-9)
+
+
+def test_stable_hyper_adds_noise_only_when_needed():
+    from dkl2prism.learning.gp import stable_hyper
+
+    z = np.array([[0.0], [0.0], [1.0]])  # a repeated point: K is singular without noise
+    h = stable_hyper(z, GPHyper(1.0, 1.0, 0.0))
+    assert h.noise > 0
+    alpha, chol = posterior_arrays(z, np.array([1.0, 1.0, 0.0]), h)
+    assert np.all(np.isfinite(alpha)) and np.all(np.isfinite(chol))
+    assert stable_hyper(z, GPHyper(1.0, 1.0, 0.1)).noise == 0.1

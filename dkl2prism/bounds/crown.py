@@ -211,42 +211,55 @@ def _relu_lines(
     return s_up, t_up, s_lo
 
 
-def _backward_upper(
-    lam: torch.Tensor,
+def _backward(
     k: int,
     maps: list[tuple[torch.Tensor, torch.Tensor]],
     lines: list[tuple[torch.Tensor, torch.Tensor, torch.Tensor]],
     batch: int,
-) -> tuple[torch.Tensor, torch.Tensor]:
-    """Upper linear bound (A (B, r, n), c (B, r)) of lam @ z_k over x, where z_k is the output of map k
-    (0-based) and lam (r, h_k) is shared by all B boxes.  lines[i] relaxes relu(z_i) for i < k."""
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Lower and upper linear bounds (A_lo, c_lo, A_hi, c_hi), A (B, h_k, n), c (B, h_k), of z_k, the
+    output of map k (0-based, k >= 1), over x; lines[i] relaxes relu(z_i) for i < k.
+
+    Upper bound of Λ z_i+1 with M = Λ W_{i+1}: positive entries of M take the upper line of relu(z_i),
+    negative ones the lower line:  Λ_U' = M⁺ diag(s_up) + M⁻ diag(s_lo),  bias += M⁺ t_up; the lower
+    bound swaps the lines. The first step has the shared M = W_k; there
+        M⁺ X + M⁻ Y = M (X + Y)/2 + |M| (X - Y)/2,
+    so both bounds need only the two products with M and |M|.
+    """
     W, b = maps[k]
-    M = lam @ W  # (r, h_{k-1}) shared, or later (B, r, h)
-    bias = (lam @ b).expand(batch, -1).clone()  # (B, r)
-    if k == 0:
-        return M.expand(batch, -1, -1).clone(), bias
-    shared = True
-    for i in range(k - 1, -1, -1):
-        s_up, t_up, s_lo = lines[i]  # (B, h_i)
+    s_up, t_up, s_lo = lines[k - 1]
+    Wp, Wn = W.clamp(min=0), W.clamp(max=0)
+    Wi, bi = maps[k - 1]
+    half_sum = 0.5 * (s_up + s_lo)  # (B, h)
+    half_dif = 0.5 * (s_up - s_lo)
+    c_hi = b + t_up @ Wp.T  # (B, r)
+    c_lo = b + t_up @ Wn.T
+    if k == 1:
+        S = _shared_times_batched(W, half_sum[:, :, None] * Wi)
+        D = _shared_times_batched(W.abs(), half_dif[:, :, None] * Wi)
+        bs = (half_sum * bi) @ W.T
+        bd = (half_dif * bi) @ W.abs().T
+        return S - D, c_lo + bs - bd, S + D, c_hi + bs + bd
+    lam_hi = Wp[None] * s_up[:, None, :] + Wn[None] * s_lo[:, None, :]  # (B, r, h)
+    lam_lo = Wp[None] * s_lo[:, None, :] + Wn[None] * s_up[:, None, :]
+    c_hi = c_hi + lam_hi @ bi
+    c_lo = c_lo + lam_lo @ bi
+    M_hi = lam_hi @ Wi
+    M_lo = lam_lo @ Wi
+    for i in range(k - 2, -1, -1):
+        s_up, t_up, s_lo = lines[i]
         Wi, bi = maps[i]
-        Mp = M.clamp(min=0)
-        Mn = M.clamp(max=0)
-        if shared:
-            # relu(z_i) <= s_up z_i + t_up for positive coefficients, >= s_lo z_i for negative ones.
-            bias = bias + (t_up @ Mp.T)  # (B, r)
-            if i == 0:
-                # Λ' W_1 = M⁺ diag(s_up) W_1 + M⁻ diag(s_lo) W_1 as two shared GEMMs, never forming (B, r, h).
-                A = _shared_times_batched(Mp, s_up[:, :, None] * Wi) + _shared_times_batched(Mn, s_lo[:, :, None] * Wi)
-                bias = bias + (s_up * bi) @ Mp.T + (s_lo * bi) @ Mn.T
-                return A, bias
-            lam_b = Mp[None] * s_up[:, None, :] + Mn[None] * s_lo[:, None, :]  # (B, r, h_i)
-            shared = False
-        else:
-            bias = bias + torch.einsum("brh,bh->br", Mp, t_up)
-            lam_b = Mp * s_up[:, None, :] + Mn * s_lo[:, None, :]
-        bias = bias + lam_b @ bi
-        M = lam_b @ Wi  # (B, r, h_{i-1})
-    return M, bias
+        Mp, Mn = M_hi.clamp(min=0), M_hi.clamp(max=0)
+        c_hi = c_hi + torch.einsum("brh,bh->br", Mp, t_up)
+        lam_hi = Mp * s_up[:, None, :] + Mn * s_lo[:, None, :]
+        Mp, Mn = M_lo.clamp(min=0), M_lo.clamp(max=0)
+        c_lo = c_lo + torch.einsum("brh,bh->br", Mn, t_up)
+        lam_lo = Mp * s_lo[:, None, :] + Mn * s_up[:, None, :]
+        c_hi = c_hi + lam_hi @ bi
+        c_lo = c_lo + lam_lo @ bi
+        M_hi = lam_hi @ Wi
+        M_lo = lam_lo @ Wi
+    return M_lo, c_lo, M_hi, c_hi
 
 
 def _shared_times_batched(M: torch.Tensor, X: torch.Tensor) -> torch.Tensor:
@@ -263,8 +276,8 @@ def _crown_chunk(
     xc = 0.5 * (lo + hi)
     xr = 0.5 * (hi - lo)
 
-    def conc_upper(A: torch.Tensor, c: torch.Tensor) -> torch.Tensor:
-        return torch.einsum("bri,bi->br", A, xc) + torch.einsum("bri,bi->br", A.abs(), xr) + c
+    def conc(A: torch.Tensor, c: torch.Tensor, sign: float) -> torch.Tensor:
+        return torch.einsum("bri,bi->br", A, xc) + sign * torch.einsum("bri,bi->br", A.abs(), xr) + c
 
     lines: list[tuple[torch.Tensor, torch.Tensor, torch.Tensor]] = []
     W1, b1 = maps[0]
@@ -274,20 +287,14 @@ def _crown_chunk(
     for k in range(1, len(maps)):
         lines.append(_relu_lines(l, u, lower_slope))
         Wk, bk = maps[k]
-        eye = torch.eye(Wk.shape[0], dtype=torch.float64)
-        A_hi, c_hi = _backward_upper(eye, k, maps, lines, B)
-        A_nlo, c_nlo = _backward_upper(-eye, k, maps, lines, B)  # lower bound = -(upper bound of -z)
-        u_crown = conc_upper(A_hi, c_hi)
-        l_crown = -conc_upper(A_nlo, c_nlo)
+        A_lo, c_lo, A_hi, c_hi = _backward(k, maps, lines, B)
         # IBP from the previous layer's bounds; intersecting two sound enclosures is sound.
         a_lo, a_hi = l.clamp(min=0), u.clamp(min=0)
         ac, ar = 0.5 * (a_lo + a_hi), 0.5 * (a_hi - a_lo)
-        l_ibp = ac @ Wk.T + bk - ar @ Wk.abs().T
-        u_ibp = ac @ Wk.T + bk + ar @ Wk.abs().T
-        l = torch.maximum(l_crown, l_ibp)
-        u = torch.minimum(u_crown, u_ibp)
+        l = torch.maximum(conc(A_lo, c_lo, -1.0), ac @ Wk.T + bk - ar @ Wk.abs().T)
+        u = torch.minimum(conc(A_hi, c_hi, 1.0), ac @ Wk.T + bk + ar @ Wk.abs().T)
         if k == len(maps) - 1:
-            return -A_nlo, -c_nlo, A_hi, c_hi, l, u
+            return A_lo, c_lo, A_hi, c_hi, l, u
     # single affine map: exact
     A = W1.expand(B, -1, -1).clone()
     c = b1.expand(B, -1).clone()
@@ -329,10 +336,10 @@ def relax_network(
 def _magnitude(maps: list[tuple[torch.Tensor, torch.Tensor]], lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
     """mag_K (N, d_out): |W_K| (... (|W_1| max(|lo|, |hi|) + |b_1|) ...) + |b_K|, a bound on every |partial
     sum| met when evaluating g on the box; float rounding errors scale with it."""
-    mag = np.maximum(np.abs(lo), np.abs(hi))
+    mag = torch.from_numpy(np.maximum(np.abs(lo), np.abs(hi)))
     for W, b in maps:
-        mag = mag @ W.abs().numpy().T + b.abs().numpy()
-    return mag
+        mag = mag @ W.abs().T + b.abs()
+    return mag.numpy()
 
 
 def _widened(

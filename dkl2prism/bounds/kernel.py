@@ -54,8 +54,7 @@ _EPS = float(np.finfo(np.float64).eps)
 @dataclass(frozen=True)
 class BranchAndBound:
     """How hard to tighten: split while a gap exceeds rel_tol * (attained range) + abs_tol * scale,
-    where scale is sqrt(s2) * |alpha|_1 / sqrt(m) for the mean and s2 for the variance (standardised
-    units), for at most max_rounds halvings, with at most max_subboxes sub-boxes alive per chunk."""
+    where scale is sqrt(s2) for the mean and s2 for the variance (standardised units), for at most max_rounds halvings, with at most max_subboxes sub-boxes alive per chunk."""
 
     max_rounds: int = 6
     rel_tol: float = 0.05
@@ -188,6 +187,15 @@ def _mean_upper_quadratic(
     return base + np.max(q, axis=0).sum(axis=1), w
 
 
+def _taylor_f(x: np.ndarray) -> np.ndarray:
+    """An upper bound of f(x) = 1 - e^-x + x - 2x e^-x (x >= 0): the alternating series
+    1.5 x^2 - 5/6 x^3 + 7/24 x^4 (terms decreasing, ending on a positive one) below x = 0.01, where the
+    closed form cancels, the closed form above; widened by a relative 1e-9 for rounding."""
+    series = x * x * (1.5 - x * (5.0 / 6.0 - x * (7.0 / 24.0)))
+    closed = -np.expm1(-x) + x - 2.0 * x * np.exp(-x)
+    return np.where(x < 0.01, series, closed) * (1.0 + 1e-9) + 1e-300
+
+
 def _box_terms(pre: _Prepared, c: np.ndarray, h: np.ndarray) -> tuple[np.ndarray, ...]:
     y = pre.z_train[None, :, :] - c[:, None, :]  # (S, m, p)
     ay = np.abs(y)
@@ -242,8 +250,17 @@ def _bound_subboxes(pre: _Prepared, c: np.ndarray, h: np.ndarray) -> _SubBounds:
     dk = np.sqrt(2.0 * s2 * -np.expm1(-pre.gamma * r2)) * (1.0 + 1e-12)
     hi_rk = mu_c + pre.rkhs_norm * dk
     lo_rk = mu_c - pre.rkhs_norm * dk
+    # RKHS around the first-order Taylor expansion at the centre (second-order accurate):
+    # |mu(z) - mu(c) - grad mu(c).w| <= |mu|_H |k_z - k_c - w.grad k_c|_H, and for this kernel
+    # |k_z - k_c - w.grad k_c|_H^2 = 2 s2 f(gamma |w|^2), f(x) = 1 - e^-x + x - 2x e^-x, increasing.
+    grad = 2.0 * pre.gamma * s2 * np.einsum("sm,smp->sp", a * e0, y)
+    taylor = pre.rkhs_norm * np.sqrt(2.0 * s2 * _taylor_f(pre.gamma * r2))
+    lin = np.sum(np.abs(grad) * h, axis=1)
+    hi_rk = np.minimum(hi_rk, mu_c + lin + taylor)
+    lo_rk = np.maximum(lo_rk, mu_c - lin - taylor)
     zmax2 = np.sum((np.abs(c) + h) ** 2, axis=1)
-    mm = pre.mean_margin_base + pre.mean_margin_per_z2 * zmax2
+    # the gradient term adds rounding ~ eps * |alpha|_1 s2 * 2 gamma |y| |h|; |y| |h| <= zmax2 + |z_i|^2
+    mm = pre.mean_margin_base + pre.mean_margin_per_z2 * zmax2 * 2.0
     mean_hi = np.minimum(np.minimum(hi_int, hi_lin), hi_rk) + mm
     mean_lo = np.maximum(np.maximum(lo_int, lo_lin), lo_rk) - mm
     # variance: Lipschitz standard deviation around the centre
@@ -261,6 +278,27 @@ def _bound_subboxes(pre: _Prepared, c: np.ndarray, h: np.ndarray) -> _SubBounds:
     v_rad = k_rad @ pre.linv_abs.T
     var_hi_int = s2 - np.sum(np.maximum(v_mid - v_rad, 0.0) ** 2, axis=1)
     var_lo_int = s2 - np.sum((v_mid + v_rad) ** 2, axis=1)
+    # variance: first-order Taylor of the posterior feature map psi (sigma(z) = |psi_z| in the posterior
+    # RKHS). psi_z = psi_c + w.grad psi_c + R, and |R| <= sqrt(E) with E the prior Taylor remainder above
+    # (psi = T^(1/2) phi with 0 <= T <= I). |psi_c + w.grad psi_c|^2 = var_c + 2 w.g + w^T H w with
+    # g = -v_c^T V_J, H = 2 gamma s2 I - V_J^T V_J (V_J = L^{-1} dk(Z, c)/dc, (S, m, p)); H is a Gram
+    # matrix (PSD), so 0 <= w^T H w <= |h|^T |H| |h|.
+    J = (2.0 * pre.gamma * s2) * (e0[:, :, None] * y)  # dk(z_i, c)/dc (S, m, p)
+    S_, m_, p_ = J.shape
+    VJ = (pre.linv @ J.transpose(1, 0, 2).reshape(m_, S_ * p_)).reshape(m_, S_, p_).transpose(1, 0, 2)
+    gvec = -np.einsum("sm,smp->sp", v_c, VJ)
+    H = -np.einsum("smp,smq->spq", VJ, VJ)
+    H[:, np.arange(p_), np.arange(p_)] += 2.0 * pre.gamma * s2
+    quad_hi = np.einsum("sp,spq,sq->s", h, np.abs(H), h)
+    lin_v = 2.0 * np.sum(np.abs(gvec) * h, axis=1)
+    qm = 4.0 * vm * (1.0 + 2.0 * pre.gamma * np.sum(h, axis=1) ** 2)
+    sqrt_e = np.sqrt(2.0 * s2 * _taylor_f(pre.gamma * r2))
+    q_hi = np.sqrt(np.maximum(var_c + lin_v + quad_hi + qm, 0.0))
+    q_lo = np.sqrt(np.maximum(var_c - lin_v - qm, 0.0))
+    var_hi_tay = (q_hi + sqrt_e) ** 2
+    var_lo_tay = np.maximum(q_lo - sqrt_e, 0.0) ** 2
+    var_hi_lip = np.minimum(var_hi_lip, var_hi_tay)
+    var_lo_lip = np.maximum(var_lo_lip, var_lo_tay)
     var_hi = np.minimum(np.minimum(var_hi_lip, var_hi_int + vm), s2 + vm) + vm
     var_lo = np.maximum(np.maximum(var_lo_lip, var_lo_int - vm), 0.0)
     var_lo = np.maximum(var_lo - vm, 0.0)
@@ -325,7 +363,7 @@ def _bnb_chunk(
     owner = np.arange(n_box)
     c = 0.5 * (zlo + zhi)
     h = 0.5 * (zhi - zlo)
-    m_scale = np.sqrt(pre.s2) * pre.alpha_l1 / np.sqrt(max(pre.alpha.size, 1))
+    m_scale = np.sqrt(pre.s2)
     for rnd in range(bnb.max_rounds + 1):
         sb = _bound_in_slices(pre, c, h, bnb.chunk_boxes)
         active = np.zeros(n_box, dtype=bool)

@@ -316,7 +316,7 @@ def parse_fields(block: np.ndarray, punctuation: bytes, pattern: Sequence[int], 
     ints = [_digits(blanked, field_at.reshape(L, -1)[:, j], length[:, j]) for j in range(leading_ints)]
     T -= leading_ints
     text = blanked.tobytes()
-    values = np.zeros(0)
+    values: np.ndarray = np.zeros(0)
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")  # numpy warns when it stops at a bad number: we check the count
         try:
@@ -331,10 +331,10 @@ def parse_fields(block: np.ndarray, punctuation: bytes, pattern: Sequence[int], 
             except ValueError:
                 raise LineError(k // max(T, 1), f"{tok.decode(errors='replace')!r} is not a number") from None
         raise LineError(0, "could not parse the numbers")
-    values = values.reshape(L, T)
+    table = values.reshape(L, T)
     if ints:
-        values = np.concatenate([np.stack(ints, axis=1).astype(np.float64), values], axis=1)
-    return values, names
+        table = np.concatenate([np.stack(ints, axis=1).astype(np.float64), table], axis=1)
+    return table, names
 
 
 def _digits(blanked: np.ndarray, start: np.ndarray, length: np.ndarray) -> np.ndarray:

@@ -110,7 +110,7 @@ def _write_sta(imdp: IMDP, path: Path) -> None:
                 f.write(format_boxes("%d:(0", ",", ")", np.arange(c0, c1), imdp.cell_lower[c0:c1],
                                      imdp.cell_upper[c0:c1]))
         else:
-            f.write("".join(f"{c}:(0)\n" for c in range(imdp.n_cells)))
+            f.write(("%d:(0)\n" * imdp.n_cells) % tuple(range(imdp.n_cells)))
         zeros = ",0" * (2 * n)
         for k, (_, s) in enumerate(special):
             f.write(f"{s}:({k + 1}{zeros})\n")

@@ -14,6 +14,7 @@ and the z quantiles z50, z95, z99 and z_max.
 from __future__ import annotations
 
 import dataclasses
+from collections.abc import Callable
 from typing import Any
 
 import numpy as np
@@ -74,7 +75,7 @@ def _figures(model: LearnedModel, action: int, mu: np.ndarray, var: np.ndarray, 
 
 
 def run_accuracy(task: Task, kinds: list[str], n_test: int = 100_000, seed: int = 1, action: int = 0,
-                 progress: Any = None) -> dict[str, dict[str, Any]]:
+                 progress: Callable[[str], None] | None = None) -> dict[str, dict[str, Any]]:
     """Simulate the task's data, train each kind and report calibrated and raw accuracy for ``action``.
 
     Returns {kind: {"err_mu", "err_sigma", "coverage_2sigma", "z_max", ..., "train_s", "inflation",

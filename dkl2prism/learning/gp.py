@@ -113,6 +113,23 @@ def posterior_arrays(z: np.ndarray, t: np.ndarray, hyper: GPHyper) -> tuple[np.n
     return alpha, chol
 
 
+def stable_hyper(z: np.ndarray, hyper: GPHyper) -> GPHyper:
+    """``hyper`` with the noise raised (by factors of 10 from 1e-10 s2) until K + s_n I factors in float64.
+
+    Raising the likelihood noise only widens the posterior variance, so the fallback is conservative; the
+    returned noise is the one the stored posterior uses."""
+    noise = hyper.noise
+    for _ in range(8):
+        k = se_kernel(z, z, hyper.lengthscale, hyper.outputscale)
+        k[np.diag_indices_from(k)] += noise
+        try:
+            cholesky(k, lower=True)
+            return GPHyper(hyper.lengthscale, hyper.outputscale, noise)
+        except np.linalg.LinAlgError:
+            noise = max(noise * 10.0, 1e-10 * hyper.outputscale)
+    raise np.linalg.LinAlgError("kernel matrix is not positive definite even with added noise")
+
+
 def group_by_size(sizes: Sequence[int]) -> dict[int, list[int]]:
     """Indices of the GPs grouped by training-set size (each group is one batch GP)."""
     groups: dict[int, list[int]] = {}

@@ -25,6 +25,7 @@ import os
 import shutil
 import tempfile
 import time
+import warnings
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
@@ -35,9 +36,9 @@ from torch import nn
 
 from dkl2prism.config import MODEL_KINDS, ModelConfig
 from dkl2prism.data import Dataset
-from dkl2prism.errors import ConfigError, DataError, RunDirError
+from dkl2prism.errors import CalibrationWarning, ConfigError, DataError, RunDirError
 from dkl2prism.learning.calibration import CalibrationRecord, calibrate_action
-from dkl2prism.learning.gp import group_by_size, posterior_arrays, train_batch_gp
+from dkl2prism.learning.gp import GPHyper, group_by_size, posterior_arrays, stable_hyper, train_batch_gp
 from dkl2prism.learning.networks import build_sequential, layer_sizes, train_networks
 from dkl2prism.learning.posterior import ActionPosterior, DimPosterior, network_forward
 from dkl2prism.systems import System
@@ -86,6 +87,25 @@ class LearnedModel:
     def calibrated_ok(self) -> bool:
         """Held-out (cross-fitted) 2σ coverage ≥ coverage_required in every (action, dim)."""
         return self.calibration.calibrated_ok
+
+    def calibration_summary(self) -> str:
+        """One line for the run summary; when coverage is short it names the worst (action, dim)."""
+        cal = self.calibration
+        cov = cal.holdout_coverage
+        a, j = np.unravel_index(int(np.argmin(cov)), cov.shape)
+        how = "variance inflation" if cal.calibrated else "no calibration (model.calibrate = false)"
+        line = (f"held-out 2σ coverage min {cov.min():.3f} (action {self.action_names[a]}, dim {j}; raw "
+                f"{cal.holdout_coverage_raw.min():.3f}; {how}, inflation max {cal.inflation.max():.3g})")
+        if self.calibrated_ok:
+            return line
+        return (f"WARNING: the learned model is over-confident: {line} is below the required "
+                f"{cal.coverage_required:.3f}; its guarantees may not hold for the true system. Set "
+                "model.calibrate = true, give more data, or train the network longer.")
+
+    def warn_if_uncalibrated(self) -> None:
+        """Issue a CalibrationWarning when held-out coverage is below the required level."""
+        if not self.calibrated_ok:
+            warnings.warn(self.calibration_summary(), CalibrationWarning, stacklevel=2)
 
     def predict(self, x: np.ndarray, action: int) -> tuple[np.ndarray, np.ndarray]:
         """Posterior mean and latent variance of f(x, action), each (N, n) float64."""
@@ -204,13 +224,13 @@ def train_model(model_cfg: ModelConfig, system: System, d_a: Dataset, d_pred: Da
             t_all.append((target - shift[i]) / scale[i])
     noise_init = np.tile(nv, n_act) / scale**2
     say(f"{kind}: fitting {n_act * n} GP hyper-parameter sets ({model_cfg.gp_steps} Adam steps)")
-    hypers: list = [None] * (n_act * n)
+    hypers: list[GPHyper] = [GPHyper(1.0, 1.0, 1.0)] * (n_act * n)  # placeholders, all overwritten
     for _m, idx in group_by_size([len(t) for t in t_all]).items():
         torch.manual_seed(seed)
         hs = train_batch_gp(np.stack([z_all[i] for i in idx]), np.stack([t_all[i] for i in idx]),
                             noise_init[idx], model_cfg.gp_steps, model_cfg.gp_lr)
         for i, h in zip(idx, hs):
-            hypers[i] = h
+            hypers[i] = stable_hyper(z_all[i], h)
 
     actions_raw = []
     for a in range(n_act):
