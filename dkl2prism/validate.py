@@ -28,8 +28,8 @@ def wilson_interval(successes: np.ndarray, n: int, alpha: float = 0.01) -> tuple
     return np.clip(centre - half, 0, 1), np.clip(centre + half, 0, 1)
 
 
-def simulate_controller(system: Any, ctrl: Any, x0: np.ndarray, horizon: int, rng: np.random.Generator
-                        ) -> tuple[np.ndarray, list[np.ndarray]]:
+def simulate_controller(system: Any, ctrl: Any, x0: np.ndarray, horizon: int, rng: np.random.Generator,
+                        keep: np.ndarray | None = None) -> tuple[np.ndarray, list[np.ndarray]]:
     """Vectorised closed-loop simulation of many runs; returns success flags and a few trajectories."""
     t = ctrl.tables
     X = t.partition.state_space
@@ -38,8 +38,8 @@ def simulate_controller(system: Any, ctrl: Any, x0: np.ndarray, horizon: int, rn
     dfa = np.full(n_runs, t.dfa_initial, dtype=np.int64)
     active = np.ones(n_runs, dtype=bool)
     success = np.zeros(n_runs, dtype=bool)
-    keep = min(n_runs, 20)
-    traj = [x0[:keep].copy()]
+    keep = np.arange(min(n_runs, 20)) if keep is None else keep
+    traj = [x0[keep].copy()]
     for _ in range(horizon + 1):
         idx = np.flatnonzero(active)
         if idx.size == 0:
@@ -58,8 +58,8 @@ def simulate_controller(system: Any, ctrl: Any, x0: np.ndarray, horizon: int, rn
         x[idx] = system.step(x[idx], actions, rng)
         out = ~X.contains(x[idx])
         active[idx[out]] = False
-        traj.append(np.where(active[:keep, None], x[:keep], np.nan))
-    return success, [np.array(traj)[:, i] for i in range(keep)]
+        traj.append(np.where(active[keep, None], x[keep], np.nan))
+    return success, [np.array(traj)[:, i] for i in range(len(keep))]
 
 
 def validate_run(run_dir: Path, cells: int, runs: int, horizon: int, seed: int, rep: Any) -> dict[str, Any]:
@@ -91,7 +91,8 @@ def validate_run(run_dir: Path, cells: int, runs: int, horizon: int, seed: int, 
     ctrl = run.controller()
     x0 = rng.uniform(np.repeat(P.lower[sel], runs, 0), np.repeat(P.upper[sel], runs, 0))
     rep.info(f"[validate] simulating {len(sel)} cells × {runs} runs, horizon {horizon} ...")
-    success, trajs = simulate_controller(task.system, ctrl, x0, horizon, rng)
+    success, trajs = simulate_controller(task.system, ctrl, x0, horizon, rng,
+                                         keep=np.arange(0, len(x0), runs)[:: max(1, len(sel) // 20)])
     succ = success.reshape(len(sel), runs).sum(axis=1)
     w_lo, w_hi = wilson_interval(succ, runs)
     viol_low = w_hi < p_lo[sel]
@@ -129,7 +130,7 @@ def _plot_validation(run_dir: Path, lo: np.ndarray, hi: np.ndarray, emp: np.ndar
     fig, ax = plt.subplots(figsize=(8, 4))
     xs = np.arange(len(order))
     ax.fill_between(xs, lo[order], hi[order], color="#90caf9", alpha=0.6, step="mid", label="[p̌, p̂]")
-    ax.errorbar(xs, emp[order], yerr=[emp[order] - wl[order], wh[order] - emp[order]], fmt="o", ms=3,
+    ax.errorbar(xs, emp[order], yerr=[np.maximum(emp[order] - wl[order], 0), np.maximum(wh[order] - emp[order], 0)], fmt="o", ms=3,
                 color="black", label="empirical (99 % Wilson)")
     ax.set_xlabel("sampled cell (sorted by p̌)")
     ax.set_ylabel("P(φ)")
