@@ -35,7 +35,9 @@ KIND_INPUT = {"s-dkl": "net_j", "f-dkl": "net_all", "gp": "state"}
 
 def random_network(seed: int, lower: np.ndarray, upper: np.ndarray) -> nn.Sequential:
     torch.manual_seed(seed)
-    net = nn.Sequential(nn.Linear(3, 128), nn.ReLU(), nn.Linear(128, 128), nn.ReLU(), nn.Linear(128, 3)).double()
+    net = nn.Sequential(
+        nn.Linear(3, 128), nn.ReLU(), nn.Linear(128, 128), nn.ReLU(), nn.Linear(128, 3)
+    ).double()
     x = torch.as_tensor(np.random.default_rng(seed).uniform(lower, upper, (4000, 3)))
     with torch.no_grad():
         g = net(x)
@@ -66,8 +68,9 @@ def main() -> None:
     ap.add_argument("--cells", type=int, default=0, help="use only the first N cells (0: all)")
     ap.add_argument("--samples", type=int, default=64, help="sampled states per cell for the tightness check")
     ap.add_argument("--rounds", type=int, default=BranchAndBound().max_rounds)
+    ap.add_argument("--threads", type=int, default=2, help="torch threads")
     args = ap.parse_args()
-    torch.set_num_threads(2)
+    torch.set_num_threads(args.threads)
 
     task = load_task(ROOT / "specs" / "dubins_phi1.toml")
     part = grid_partition(task.system.state_space, task.grid_step, task.regions)
@@ -78,14 +81,16 @@ def main() -> None:
     X = task.system.state_space
     rng = np.random.default_rng(0)
     bnb = BranchAndBound(max_rounds=args.rounds)
-    print(f"Dubins grid: {N} cells, {args.actions} actions, m = 400, branch-and-bound rounds = {bnb.max_rounds}")
+    print(
+        f"Dubins grid: {N} cells, {args.actions} actions, m = 400, branch-and-bound rounds = {bnb.max_rounds}"
+    )
 
     for kind in args.kinds:
         kin = KIND_INPUT[kind]
-        t_relax = t_post = 0.0
+        t_relax = t_post = c_relax = c_post = 0.0
         tracemalloc.start()
-        widths = {"mean": [], "var": []}
-        seen = {"mean": [], "var": []}
+        widths: dict[str, list[np.ndarray]] = {"mean": [], "var": []}
+        seen: dict[str, list[np.ndarray]] = {"mean": [], "var": []}
         outside = 0
         for a in range(args.actions):
             net = random_network(100 + a, X.lower, X.upper) if kin != "state" else None
@@ -106,12 +111,14 @@ def main() -> None:
             post = ActionPosterior(net, tuple(dims))
             relax = None
             if net is not None:
-                t0 = time.perf_counter()
+                t0, c0 = time.perf_counter(), time.process_time()
                 relax = relax_network(net, lower, upper)
                 t_relax += time.perf_counter() - t0
-            t0 = time.perf_counter()
+                c_relax += time.process_time() - c0
+            t0, c0 = time.perf_counter(), time.process_time()
             pb = action_posterior_bounds(post, lower, upper, relaxation=relax, bnb=bnb)
             t_post += time.perf_counter() - t0
+            c_post += time.process_time() - c0
             # tightness and soundness on sampled states
             S = args.samples
             xs = lower[:, None, :] + (upper - lower)[:, None, :] * rng.uniform(size=(N, S, n))
@@ -129,16 +136,26 @@ def main() -> None:
         tracemalloc.stop()
         print(f"\n[{kind}] kernel input {kin}")
         if kin != "state":
-            print(f"  relaxation ({args.actions} actions x {N} cells): {t_relax:6.2f} s")
-        print(f"  posterior bounds ({args.actions} actions x {n} dims): {t_post:6.2f} s")
-        print(f"  peak traced memory {peak / 2**30:.2f} GiB; process max RSS "
-              f"{resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2**20:.2f} GiB")
+            print(
+                f"  relaxation ({args.actions} actions x {N} cells): {t_relax:6.2f} s wall, {c_relax:6.2f} s CPU"
+            )
+        print(
+            f"  posterior bounds ({args.actions} actions x {n} dims): {t_post:6.2f} s wall, {c_post:6.2f} s CPU"
+        )
+        print(
+            f"  peak traced memory {peak / 2**30:.2f} GiB; process max RSS "
+            f"{resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2**20:.2f} GiB"
+        )
         for q in ("mean", "var"):
             w = np.concatenate(widths[q])
             s = np.concatenate(seen[q])
-            print(f"  {q:4s}: mean bound width {w.mean():.4g}, mean sampled range {s.mean():.4g}, "
-                  f"mean slack {np.mean(w - s):.4g}  (per dim widths {w.mean(axis=0).round(5)})")
-        print(f"  sampled values outside their bounds: {outside} of {4 * args.actions * N * args.samples * n}")
+            print(
+                f"  {q:4s}: mean bound width {w.mean():.4g}, mean sampled range {s.mean():.4g}, "
+                f"mean slack {np.mean(w - s):.4g}  (per dim widths {w.mean(axis=0).round(5)})"
+            )
+        print(
+            f"  sampled values outside their bounds: {outside} of {4 * args.actions * N * args.samples * n}"
+        )
 
 
 if __name__ == "__main__":

@@ -8,12 +8,20 @@ from __future__ import annotations
 
 import argparse
 import logging
+import os
 import sys
+import time
 import traceback
 import warnings
+from collections.abc import Iterator
+from contextlib import contextmanager
+from dataclasses import dataclass
 from pathlib import Path
+from typing import TextIO
 
 from dkl2prism.errors import Dkl2PrismError
+from dkl2prism.io.atomic import atomic_write_text
+from dkl2prism.report import Reporter
 
 EXIT_BAD_INPUT = 2
 EXIT_INTERNAL = 1
@@ -61,10 +69,10 @@ def build_parser() -> argparse.ArgumentParser:
     e.add_argument("--to", metavar="DIR", help="output directory (default: the run directory)")
 
     c = sub.add_parser("check", help="run the robust LTLf query with Storm on an existing IMDP file",
-                       description="Read an IMDP (DRN with double-interval values, or a PRISM .tra with .lab "
+                       description="Read an IMDP (DRN with double-interval values, or a PRISM .tra with .lab and .sta "
                                    "beside it) whose state labels carry the formula's propositions; report the "
                                    "robust lower/upper satisfaction probabilities.")
-    c.add_argument("file", help="IMDP file: .drn, or .tra (with .lab and optional .sta)")
+    c.add_argument("file", help="IMDP file: .drn, or .tra (with .lab and .sta beside it)")
     c.add_argument("--formula", required=True, help="LTLf formula over the file's state labels, e.g. 'G(!b) & F(a)'")
     c.add_argument("--precision", type=float, default=1e-6, help="Storm value-iteration precision")
     c.add_argument("--json", metavar="FILE", help="write per-state results as JSON")
@@ -83,13 +91,36 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
-    args = parser.parse_args(argv)
-    log = _setup_log(args.log)
-    from dkl2prism.report import Reporter
+    args = parser.parse_args(argv)  # usage errors: argparse prints them and exits with 2
+    if args.quiet and args.verbose:
+        print("error: --quiet and --verbose contradict each other; give at most one", file=sys.stderr)
+        return EXIT_BAD_INPUT
+    try:
+        log_stream = open(args.log, "a", encoding="utf-8") if args.log else None  # noqa: SIM115 - closed below
+    except OSError as e:
+        print(f"error: cannot open the log file {args.log} ({e.strerror}); give a writable path to --log",
+              file=sys.stderr)
+        return EXIT_BAD_INPUT
+    log = _setup_log(log_stream)
+    rep = CliReporter(quiet=args.quiet, verbose=args.verbose, log_stream=log_stream)
+    log.info("dkl2prism %s", " ".join(sys.argv[1:] if argv is None else argv))
+    old_showwarning = warnings.showwarning
+    try:
+        with warnings.catch_warnings():  # restored on return: main() may be called many times (tests, API)
+            warnings.simplefilter("default")
+            # Deprecation notices of the libraries underneath (torch, gpytorch) are not the user's business.
+            warnings.filterwarnings("ignore", category=DeprecationWarning)
+            warnings.filterwarnings("default", category=DeprecationWarning, module=r"dkl2prism")
+            _route_warnings(rep)
+            return _main_guarded(args, rep, log)
+    finally:
+        warnings.showwarning = old_showwarning
+        _close_log(log)
+        if log_stream is not None:
+            log_stream.close()
 
-    rep = Reporter(quiet=args.quiet, verbose=args.verbose)
-    warnings.simplefilter("default")
-    _route_warnings(rep)
+
+def _main_guarded(args: argparse.Namespace, rep: CliReporter, log: logging.Logger) -> int:
     try:
         return _dispatch(args, rep)
     except Dkl2PrismError as e:
@@ -97,7 +128,9 @@ def main(argv: list[str] | None = None) -> int:
         log.error("bad input: %s", e)
         return e.exit_code
     except KeyboardInterrupt:
-        print("interrupted: finished stages are kept; run the same command again to resume", file=sys.stderr)
+        msg = "interrupted: finished stages are kept; run the same command again to resume"
+        print(msg, file=sys.stderr)
+        log.error(msg)
         return EXIT_INTERRUPTED
     except Exception as e:  # noqa: BLE001 - the one place that catches bugs
         tb = traceback.format_exc()
@@ -108,7 +141,7 @@ def main(argv: list[str] | None = None) -> int:
         return EXIT_INTERNAL
 
 
-def _dispatch(args: argparse.Namespace, rep) -> int:  # noqa: ANN001
+def _dispatch(args: argparse.Namespace, rep: CliReporter) -> int:
     if args.command == "run":
         from dkl2prism.config import load_task
         from dkl2prism.runner import print_summary_table, run_task
@@ -123,8 +156,10 @@ def _dispatch(args: argparse.Namespace, rep) -> int:  # noqa: ANN001
                 raise Dkl2PrismError("--refinements must be ≥ 0 and --refine-count > 0")
             task = task.with_refinement(args.refinements, args.refine_count)
         out = Path(args.out) if args.out else Path("runs") / task.name
+        args.out = str(out)  # where an internal error's traceback goes (crash.log in the run directory)
+        _preflight(task)
         run = run_task(task, out, rep, plots=not args.no_plots)
-        print(print_summary_table(run.summary))
+        _emit(rep, print_summary_table(run.summary))
         return 0
     if args.command == "accuracy":
         from dkl2prism.config import MODEL_KINDS, load_task
@@ -144,7 +179,7 @@ def _dispatch(args: argparse.Namespace, rep) -> int:  # noqa: ANN001
                 "accuracy needs a simulator (the true f) to measure errors; this task uses a data file"
             )
         results = run_accuracy(task, kinds, n_test=args.n_test, seed=task.seed)
-        print(format_accuracy_table(results))
+        _emit(rep, format_accuracy_table(results))
         if args.json:
             from dkl2prism.pipeline import write_json
 
@@ -159,7 +194,7 @@ def _dispatch(args: argparse.Namespace, rep) -> int:  # noqa: ANN001
     if args.command == "check":
         from dkl2prism.runner import check_file
 
-        print(check_file(Path(args.file), args.formula, args.precision, Path(args.json) if args.json else None))
+        _emit(rep, check_file(Path(args.file), args.formula, args.precision, Path(args.json) if args.json else None))
         return 0
     if args.command == "validate":
         from dkl2prism.validate import format_validation, validate_run
@@ -169,43 +204,119 @@ def _dispatch(args: argparse.Namespace, rep) -> int:  # noqa: ANN001
                 raise Dkl2PrismError(f"{name} must be positive, got {val}")
         report = validate_run(Path(args.run_dir), cells=args.cells, runs=args.runs, horizon=args.horizon,
                               seed=args.seed, rep=rep)
-        print(format_validation(report))
+        _emit(rep, format_validation(report))
         return 0
     raise Dkl2PrismError(f"unknown command {args.command}")
 
 
-def _setup_log(path: str | None) -> logging.Logger:
+def _emit(rep: CliReporter, text: str) -> None:
+    """A command's result: on stdout (even with --quiet) and in the log."""
+    print(text)
+    rep._log(text)
+
+
+def _preflight(task) -> None:  # noqa: ANN001
+    """Read and check the task's data file before anything is written: bad data must leave no run directory."""
+    if task.data.file is None:
+        return
+    from dkl2prism import pipeline as pl
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")  # the run itself reads the data again and warns then
+        pl.load_data(task)
+
+
+@dataclass
+class CliReporter(Reporter):
+    """The Reporter of the command line: everything it prints also goes to the --log file (debug lines
+    included, whatever --quiet says), and it carries the test hook that stops a run inside a stage.
+
+    Test hook: with ``DKL2PRISM_TEST_STOP_AT=<stage>`` in the environment, the run writes the file named by
+    ``DKL2PRISM_TEST_STOP_FILE`` (if set) when that stage starts (not when it is read from the cache) and
+    then waits there for up to ``DKL2PRISM_TEST_STOP_S`` seconds (default 120), so that a test can send
+    SIGINT or SIGKILL at a known point. Without the variable nothing changes.
+    """
+
+    log_stream: TextIO | None = None
+
+    def _log(self, msg: str) -> None:
+        if self.log_stream is not None:
+            self.log_stream.write(msg + "\n")
+            self.log_stream.flush()
+
+    def info(self, msg: str) -> None:
+        self._log(msg)
+        super().info(msg)
+
+    def debug(self, msg: str) -> None:
+        self._log(f"  {msg}")
+        super().debug(msg)
+
+    def warn(self, msg: str) -> None:
+        self._log(f"WARNING: {msg}")
+        super().warn(msg)
+
+    @contextmanager
+    def stage(self, name: str, what: str, *, cached: bool = False) -> Iterator[None]:
+        with super().stage(name, what, cached=cached):
+            if not cached and os.environ.get("DKL2PRISM_TEST_STOP_AT") == name:
+                _stop_here()
+            yield
+
+
+def _stop_here() -> None:
+    marker = os.environ.get("DKL2PRISM_TEST_STOP_FILE")
+    if marker:
+        Path(marker).write_text(str(os.getpid()))
+    time.sleep(float(os.environ.get("DKL2PRISM_TEST_STOP_S", "120")))
+
+
+def _setup_log(stream: TextIO | None) -> logging.Logger:
     log = logging.getLogger("dkl2prism")
     log.setLevel(logging.INFO)
     log.propagate = False
-    for h in list(log.handlers):
-        log.removeHandler(h)
-    if path:
-        h = logging.FileHandler(path)
+    _close_log(log)
+    if stream is not None:
+        h: logging.Handler = logging.StreamHandler(stream)
         h.setFormatter(logging.Formatter("%(asctime)s %(levelname)s %(message)s"))
-        log.addHandler(h)
     else:
-        log.addHandler(logging.NullHandler())
+        h = logging.NullHandler()
+    log.addHandler(h)
     return log
 
 
+def _close_log(log: logging.Logger) -> None:
+    for h in list(log.handlers):
+        log.removeHandler(h)
+        h.close()
+
+
 def _crash_log(tb: str, args: argparse.Namespace) -> str:
+    """Keep the traceback: in the run directory when there is one, else in the --log file or the cwd."""
+    places = []
     if getattr(args, "log", None):
-        return str(args.log)
+        places.append(str(args.log))  # written by the logger already
     run_dir = getattr(args, "out", None) or getattr(args, "run_dir", None)
-    target = Path(run_dir) / "crash.log" if run_dir and Path(run_dir).is_dir() else Path("dkl2prism-crash.log")
-    try:
-        target.write_text(tb)
-    except OSError:
-        return "(could not write a crash log)"
-    return str(target)
+    if run_dir and Path(run_dir).is_dir():
+        target: Path | None = Path(run_dir) / "crash.log"
+    elif not places:
+        target = Path("dkl2prism-crash.log")
+    else:
+        target = None
+    if target is not None:
+        try:
+            atomic_write_text(target, tb)
+            places.insert(0, str(target))
+        except OSError:
+            places.append(f"(could not write {target})")
+    return " and ".join(places) if places else "(could not write a crash log)"
 
 
-def _route_warnings(rep) -> None:  # noqa: ANN001
-    def show(message, category, filename, lineno, file=None, line=None):  # noqa: ANN001
+def _route_warnings(rep: Reporter) -> None:
+    def show(message, category, filename, lineno, file=None, line=None):  # noqa: ANN001, ANN202
         rep.warn(str(message))
 
-    warnings.showwarning = show  # type: ignore[assignment]
+    warnings.showwarning = show
 
 
 if __name__ == "__main__":

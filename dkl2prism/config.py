@@ -36,11 +36,11 @@ class DataConfig:
 class ModelConfig:
     kind: str = "s-dkl"
     hidden: tuple[int, ...] = (64, 64)
-    epochs: int = 400  # network pre-training epochs (stochastic mini-batches)
+    epochs: int = 200  # network pre-training epochs (stochastic mini-batches)
     batch_size: int = 64
     lr: float = 1e-3
-    gp_steps: int = 300  # Adam steps on the exact marginal likelihood
-    gp_lr: float = 0.05
+    gp_steps: int = 150  # Adam steps on the exact marginal likelihood
+    gp_lr: float = 0.1
     calibrate: bool = True  # held-out variance inflation so that 2σ coverage reaches nominal
     coverage_required: float = 0.93
     pretrained: str | None = None  # a saved model directory (relative to the task file) to start from

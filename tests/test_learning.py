@@ -21,6 +21,7 @@ from dkl2prism.learning.calibration import (
     coverage_at,
     floor_for,
     inflation_for,
+    moment_floor,
     required_floor,
     required_inflation,
 )
@@ -29,7 +30,7 @@ from dkl2prism.learning.networks import train_networks
 from dkl2prism.systems import load_system
 
 ROOT = Path(__file__).resolve().parents[1]
-FAST = ModelConfig(kind="s-dkl", hidden=(32, 32), epochs=60, batch_size=64, gp_steps=100)
+FAST = ModelConfig(kind="s-dkl", hidden=(32, 32), epochs=40, batch_size=64, gp_steps=60, gp_lr=0.1)
 
 
 @pytest.fixture(scope="module")
@@ -74,9 +75,10 @@ def test_shapes_and_contract(trained, sys2d, kind):
             assert dp.kernel_input == expect and dp.dim == j
             assert dp.mean_net == kind.startswith("nngp")
             assert dp.z_train.shape == (60, 1 if expect == "net_j" else 2)
-            # var_scale = out_scale^2 * c with c ≥ 1 (calibration never tightens)
+            # var_scale = out_scale^2 * c with c ≥ 1 and var_floor ≥ 0 (calibration never tightens)
             c = dp.var_scale / dp.out_scale**2
             assert c == pytest.approx(m.calibration.inflation[a, j]) and c >= 1.0
+            assert dp.var_floor >= 0.0
 
 
 def test_limited_networks_see_only_d_pred(sys2d, splits):
@@ -85,7 +87,10 @@ def test_limited_networks_see_only_d_pred(sys2d, splits):
     m = train_model(dataclasses.replace(FAST, kind="s-dkl-l"), sys2d, d_a, d_pred, d_hold, seed=5)
     xs = [d_pred.for_action(a)[0] for a in range(4)]
     ys = [d_pred.for_action(a)[1] for a in range(4)]
-    nets, _ = train_networks(xs, ys, FAST.hidden, FAST.epochs, FAST.batch_size, FAST.lr, seed=5)
+    # the -l kind runs as many optimiser steps as the full kind: epochs scaled by |D_a| / |D_pred| batches
+    bs = FAST.batch_size
+    epochs = FAST.epochs * (-(-len(d_a.for_action(0)[0]) // bs)) // (-(-len(xs[0]) // bs))
+    nets, _ = train_networks(xs, ys, FAST.hidden, epochs, FAST.batch_size, FAST.lr, seed=5)
     x = torch.as_tensor(np.random.default_rng(1).uniform(-2, 2, (50, 2)))
     with torch.no_grad():
         for a in range(4):
@@ -243,9 +248,9 @@ def test_model_prediction_equals_hand_assembled_formula(trained, kind):
             t_mean = k @ np.linalg.solve(kk, t_train)
             expect_mu = dp.out_shift + dp.out_scale * t_mean + (g[:, j] if dp.mean_net else 0.0)
             quad = np.einsum("ij,ij->i", k, np.linalg.solve(kk, k.T).T)
-            expect_var = dp.var_scale * (dp.outputscale - quad)
+            expect_var = dp.var_scale * np.maximum(dp.outputscale - quad, 0) + dp.var_floor
             np.testing.assert_allclose(mu[:, j], expect_mu, rtol=1e-7, atol=1e-9)
-            np.testing.assert_allclose(var[:, j], np.maximum(expect_var, 0), rtol=1e-5, atol=1e-12)
+            np.testing.assert_allclose(var[:, j], expect_var, rtol=1e-5, atol=1e-12)
 
 
 # --------------------------------------------------------------------------------------------------
@@ -286,6 +291,7 @@ def test_calibration_restores_coverage_of_overconfident_gaussian():
     cal1 = calibrate_action(honest, var, nv, rng)
     assert np.all(cal1.inflation < 1.6) and np.all(cal1.coverage_raw > 0.94)
     assert np.all(cal1.var_floor < 0.3 * var.mean())
+    assert np.all(np.abs(cal1.msr - 1.0) < 0.1) and np.all(np.abs(cal.msr - 1.0) < 0.2)
 
 
 def test_floor_restores_coverage_of_additive_error():
@@ -299,6 +305,15 @@ def test_floor_restores_coverage_of_additive_error():
     assert cal.coverage_floor[0] > 0.94 and cal.coverage[0] > 0.94
     v_i = required_floor(resid, var, nv)
     assert np.mean(v_i <= floor_for(v_i)) >= 0.954
+    assert np.all(cal.var_floor >= floor_for(v_i)) and np.all(cal.var_floor >= moment_floor(resid, var, nv))
+
+
+def test_moment_floor_hand_case():
+    """r² - σ_v² - var = [3, 1] (mean 2, sd sqrt(2)): floor = 2 + 2 sqrt(2)/sqrt(2) = 4; never negative."""
+    resid = np.array([[2.0], [np.sqrt(2.0)]])
+    var = np.array([[0.5], [0.5]])
+    assert moment_floor(resid, var, np.array([0.5]))[0] == pytest.approx(4.0)
+    assert moment_floor(np.zeros((5, 1)), np.ones((5, 1)), np.array([1.0]))[0] == 0.0
 
 
 # --------------------------------------------------------------------------------------------------
@@ -353,7 +368,8 @@ def test_calibration_raises_heldout_coverage(sys2d, paper_models):
         mu, var = m.uncalibrated().predict(x, a)
         raw_cov.append(np.mean(np.abs(y - mu) <= 2 * np.sqrt(var + sys2d.noise_var), axis=0))
     assert np.min(raw_cov) < 0.93  # it was over-confident before
-    assert np.max(m.calibration.inflation) > 1.5  # and it did have to inflate
+    # and it did have to widen: the additive floor (the default calibration) is positive somewhere
+    assert max(dp.var_floor for ap in m.actions for dp in ap.dims) > 0
     assert m.calibrated_ok == m.calibration.calibrated_ok
 
 
@@ -380,7 +396,7 @@ def test_run_accuracy_variants_agree_with_accuracy_report(sys2d, paper_models):
     x, f = _test_points(sys2d, 2, 3000, 4)
     mu, var = m.uncalibrated().predict(x, 2)
     direct = accuracy_report(m, sys2d, 2, 3000, 4)
-    derived = _figures(m, 2, mu, var * m.calibration.inflation[2][None, :], f)
+    derived = _figures(m, 2, mu, var + m.calibration.var_floor[2][None, :], f)
     for key in ("err_mu", "err_sigma", "coverage_2sigma", "z_max"):
         assert derived[key] == pytest.approx(direct[key], rel=1e-9)
 

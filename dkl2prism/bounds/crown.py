@@ -80,7 +80,8 @@ class LinearRelaxation:
         lo, hi = _check_boxes(lower, upper, self.lower.shape[1], "on_boxes")
         if lo.shape[0] != parent.shape[0]:
             raise DataError(
-                f"on_boxes: got {lo.shape[0]} child boxes but {parent.shape[0]} parent indices; give one parent per child"
+                f"on_boxes: got {lo.shape[0]} child boxes but {parent.shape[0]} parent indices; "
+                "give one parent per child"
             )
         inside = np.all((lo >= self.lower[parent]) & (hi <= self.upper[parent]), axis=1)
         if not np.all(inside):
@@ -99,7 +100,12 @@ class LinearRelaxation:
 
 
 def concretize(
-    A_lo: np.ndarray, b_lo: np.ndarray, A_hi: np.ndarray, b_hi: np.ndarray, lower: np.ndarray, upper: np.ndarray
+    A_lo: np.ndarray,
+    b_lo: np.ndarray,
+    A_hi: np.ndarray,
+    b_hi: np.ndarray,
+    lower: np.ndarray,
+    upper: np.ndarray,
 ) -> tuple[np.ndarray, np.ndarray]:
     """Exact range of the lower line's minimum and the upper line's maximum over each box:
     min_x A x + b = A c - |A| r + b and max_x A x + b = A c + |A| r + b (c centre, r half-width)."""
@@ -117,7 +123,9 @@ def affine_chain(net: nn.Module) -> list[tuple[torch.Tensor, torch.Tensor]]:
     idempotent); a leading or trailing ReLU gets an identity affine map on its other side.
     """
     if not isinstance(net, nn.Sequential):
-        raise ConfigError(f"the network must be an nn.Sequential of Linear and ReLU layers, got {type(net).__name__}")
+        raise ConfigError(
+            f"the network must be an nn.Sequential of Linear and ReLU layers, got {type(net).__name__}"
+        )
     maps: list[tuple[torch.Tensor, torch.Tensor]] = []
     pending: tuple[torch.Tensor, torch.Tensor] | None = None  # affine map since the last ReLU
     relu_open = False  # a ReLU is waiting for the next affine map
@@ -182,7 +190,9 @@ def _check_boxes(lower: object, upper: object, d_in: int, where: str) -> tuple[n
         raise DataError(f"{where}: box bounds must be finite numbers")
     if np.any(lo > hi):
         bad = int(np.flatnonzero(np.any(lo > hi, axis=1))[0])
-        raise DataError(f"{where}: box {bad} has lower > upper ({lo[bad]} > {hi[bad]}); swap or fix the bounds")
+        raise DataError(
+            f"{where}: box {bad} has lower > upper ({lo[bad]} > {hi[bad]}); swap or fix the bounds"
+        )
     return lo, hi
 
 
@@ -302,7 +312,10 @@ def _crown_chunk(
 
 
 def relax_network(
-    net: nn.Module, lower: np.ndarray | torch.Tensor, upper: np.ndarray | torch.Tensor, lower_slope: str = "adaptive"
+    net: nn.Module,
+    lower: np.ndarray | torch.Tensor,
+    upper: np.ndarray | torch.Tensor,
+    lower_slope: str = "adaptive",
 ) -> LinearRelaxation:
     """CROWN linear bounds of ``net`` (an nn.Sequential of Linear/ReLU) over the boxes [lower[i], upper[i]].
 
@@ -328,7 +341,8 @@ def relax_network(
     if N == 0:
         empty3 = np.zeros((0, d_out, d_in))
         empty2 = np.zeros((0, d_out))
-        return LinearRelaxation(lo_np, hi_np, empty3, empty2, empty3.copy(), empty2.copy(), empty2.copy(), empty2.copy())
+        e2 = empty2.copy
+        return LinearRelaxation(lo_np, hi_np, empty3, empty2, empty3.copy(), e2(), e2(), e2())
     A_lo, b_lo, A_hi, b_hi, o_lo, o_hi = (np.concatenate([p[i] for p in parts]) for i in range(6))
     return _widened(lo_np, hi_np, A_lo, b_lo, A_hi, b_hi, o_lo, o_hi, mag)
 

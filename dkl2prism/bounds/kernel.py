@@ -18,15 +18,19 @@ mean
     terms with alpha_i > 0 take the chord and terms with alpha_i < 0 a tangent, giving
     mu(z) <= const + sum_i beta_i t_i(z), which in w = z - c is gamma (B |w|^2 - 2 v.w) + const with
     B = sum beta_i, v = sum beta_i (z_i - c): separable in the coordinates of w, so maximised exactly over
-    [-h, h] one coordinate at a time. The tangent points are first the centre, then the maximiser found;
+    [-h, h] one coordinate at a time. The tangent points are at the centre;
   * RKHS: |mu(z) - mu(c)| <= |mu|_H d_k(z, c) with |mu|_H^2 = alpha^T K alpha and
-    d_k(z, c)^2 = 2 s2 (1 - exp(-gamma |z - c|^2)), largest at a corner: |z - c|^2 <= |h|^2.
+    d_k(z, c)^2 = 2 s2 (1 - exp(-gamma |z - c|^2)), largest at a corner: |z - c|^2 <= |h|^2;
+  * RKHS around the Taylor line: |mu(z) - mu(c) - grad mu(c).w| <= |mu|_H |k_z - k_c - w.grad k_c|_H,
+    and that distance is sqrt(2 s2 f(gamma |w|^2)), f(x) = 1 - e^-x + x - 2x e^-x ~ 1.5 x^2: second order
+    in the box size, so it dominates on small boxes and makes branch and bound converge fast.
 variance
+  * first-order Taylor of the posterior feature map (see _bound_subboxes), second order in the box size;
   * the posterior standard deviation is 1-Lipschitz in d_k (it is the norm of the posterior-covariance
     feature map, and k - k_post is a PSD kernel, so d_post <= d_k): sigma(c) - D <= sigma(z) <= sigma(c) + D
     with D = max over the box of d_k(z, c);
-  * interval arithmetic: k(Z, z) in [k_lo, k_hi] gives L^{-1} k in [L^{-1} k_mid -/+ |L^{-1}| k_rad], hence
-    bounds on |L^{-1} k|^2;
+  * optionally (BranchAndBound.interval_cholesky) interval arithmetic: k(Z, z) in [k_lo, k_hi] gives
+    L^{-1} k in [L^{-1} k_mid -/+ |L^{-1}| k_rad], hence bounds on |L^{-1} k|^2 (rarely tighter, 2x cost);
   * 0 <= var <= s2.
 
 Branch and bound: while the gap between a box's bound and the best value attained at sampled points of
@@ -54,13 +58,20 @@ _EPS = float(np.finfo(np.float64).eps)
 @dataclass(frozen=True)
 class BranchAndBound:
     """How hard to tighten: split while a gap exceeds rel_tol * (attained range) + abs_tol * scale,
-    where scale is sqrt(s2) for the mean and s2 for the variance (standardised units), for at most max_rounds halvings, with at most max_subboxes sub-boxes alive per chunk."""
+    where scale is sqrt(s2) for the mean and s2 for the variance (standardised units), for at most
+    max_rounds halvings, with at most max_subboxes sub-boxes alive per chunk."""
 
-    max_rounds: int = 6
+    max_rounds: int = 2
     rel_tol: float = 0.05
     abs_tol: float = 1e-3
     max_subboxes: int = 200_000
-    chunk_boxes: int = 8192
+    chunk_boxes: int = 2048
+    # Also intersect with interval arithmetic through L^{-1} (two more m x m products per sub-box). In the
+    # measurements the Taylor/Lipschitz variance bounds were tighter nearly everywhere, so it is off by default.
+    interval_cholesky: bool = False
+    # One-dimensional kernel inputs are bounded on a shared grid of this many intervals per lengthscale
+    # (0: bound every box directly with branch and bound).
+    grid_per_lengthscale: int = 256
 
     def __post_init__(self) -> None:
         if self.max_rounds < 0 or self.max_subboxes < 1 or self.chunk_boxes < 1:
@@ -151,8 +162,14 @@ def _prepare(dp: DimPosterior) -> _Prepared:
 
 
 def _mean_upper_quadratic(
-    pre: _Prepared, alpha: np.ndarray, y: np.ndarray, tmin: np.ndarray, tmax: np.ndarray, emin: np.ndarray,
-    h: np.ndarray, t0: np.ndarray,
+    pre: _Prepared,
+    alpha: np.ndarray,
+    y: np.ndarray,
+    tmin: np.ndarray,
+    tmax: np.ndarray,
+    emin: np.ndarray,
+    h: np.ndarray,
+    t0: np.ndarray,
 ) -> tuple[np.ndarray, np.ndarray]:
     """Upper bound (S,) of sum_i alpha_i exp(-t_i(z)) over each box (without s2) by chord/tangent lines
     and the separable quadratic; tangents of the alpha_i < 0 terms at t0 (S, m). Also the maximiser w (S, p).
@@ -223,7 +240,9 @@ class _SubBounds:
     var_seen: np.ndarray
 
 
-def _bound_subboxes(pre: _Prepared, c: np.ndarray, h: np.ndarray) -> _SubBounds:
+def _bound_subboxes(
+    pre: _Prepared, c: np.ndarray, h: np.ndarray, interval_cholesky: bool = False
+) -> _SubBounds:
     """Sound bounds (standardised units, margins included) over the boxes [c - h, c + h] (S, p)."""
     s2 = pre.s2
     y, tmin, tmax, t0 = _box_terms(pre, c, h)
@@ -234,16 +253,12 @@ def _bound_subboxes(pre: _Prepared, c: np.ndarray, h: np.ndarray) -> _SubBounds:
     # per-term intervals
     hi_int = s2 * np.sum(ap * emin + an * emax, axis=1)
     lo_int = s2 * np.sum(ap * emax + an * emin, axis=1)
-    # chord/tangent + separable quadratic, tangents at the centre, then at the maximiser found
+    # chord/tangent + separable quadratic, tangents at the centre
     a_b = np.broadcast_to(a, tmin.shape)
     hi1, w_hi = _mean_upper_quadratic(pre, a_b, y, tmin, tmax, emin, h, t0)
     nlo1, w_lo = _mean_upper_quadratic(pre, -a_b, y, tmin, tmax, emin, h, t0)
-    t_hi = pre.gamma * np.sum((y - w_hi[:, None, :]) ** 2, axis=2)
-    t_lo = pre.gamma * np.sum((y - w_lo[:, None, :]) ** 2, axis=2)
-    hi2, _ = _mean_upper_quadratic(pre, a_b, y, tmin, tmax, emin, h, np.clip(t_hi, tmin, tmax))
-    nlo2, _ = _mean_upper_quadratic(pre, -a_b, y, tmin, tmax, emin, h, np.clip(t_lo, tmin, tmax))
-    hi_lin = s2 * np.minimum(hi1, hi2)
-    lo_lin = -s2 * np.minimum(nlo1, nlo2)
+    hi_lin = s2 * hi1
+    lo_lin = -s2 * nlo1
     # RKHS around the centre
     mu_c = s2 * (e0 @ pre.alpha)
     r2 = np.sum(h * h, axis=1)
@@ -272,12 +287,16 @@ def _bound_subboxes(pre: _Prepared, c: np.ndarray, h: np.ndarray) -> _SubBounds:
     var_hi_lip = (sd_hi + dk) ** 2
     var_lo_lip = np.maximum(sd_lo - dk, 0.0) ** 2
     # variance: interval arithmetic through L^{-1}
-    k_mid = 0.5 * s2 * (emin + emax)
-    k_rad = 0.5 * s2 * (emin - emax)
-    v_mid = np.abs(k_mid @ pre.linv.T)
-    v_rad = k_rad @ pre.linv_abs.T
-    var_hi_int = s2 - np.sum(np.maximum(v_mid - v_rad, 0.0) ** 2, axis=1)
-    var_lo_int = s2 - np.sum((v_mid + v_rad) ** 2, axis=1)
+    if interval_cholesky:
+        k_mid = 0.5 * s2 * (emin + emax)
+        k_rad = 0.5 * s2 * (emin - emax)
+        v_mid = np.abs(k_mid @ pre.linv.T)
+        v_rad = k_rad @ pre.linv_abs.T
+        var_hi_int = s2 - np.sum(np.maximum(v_mid - v_rad, 0.0) ** 2, axis=1)
+        var_lo_int = s2 - np.sum((v_mid + v_rad) ** 2, axis=1)
+    else:
+        var_hi_int = np.full(c.shape[0], s2)
+        var_lo_int = np.zeros(c.shape[0])
     # variance: first-order Taylor of the posterior feature map psi (sigma(z) = |psi_z| in the posterior
     # RKHS). psi_z = psi_c + w.grad psi_c + R, and |R| <= sqrt(E) with E the prior Taylor remainder above
     # (psi = T^(1/2) phi with 0 <= T <= I). |psi_c + w.grad psi_c|^2 = var_c + 2 w.g + w^T H w with
@@ -316,12 +335,70 @@ def _bound_subboxes(pre: _Prepared, c: np.ndarray, h: np.ndarray) -> _SubBounds:
     )
 
 
-def _bound_in_slices(pre: _Prepared, c: np.ndarray, h: np.ndarray, size: int) -> _SubBounds:
-    """_bound_subboxes on slices of at most ``size`` sub-boxes (bounds the (S, m, p) temporaries)."""
+def _bound_in_slices(pre: _Prepared, c: np.ndarray, h: np.ndarray, bnb: BranchAndBound) -> _SubBounds:
+    """_bound_subboxes on slices of at most ``bnb.chunk_boxes`` sub-boxes (bounds the (S, m, p) temporaries)."""
+    size, ic = bnb.chunk_boxes, bnb.interval_cholesky
     if c.shape[0] <= size:
-        return _bound_subboxes(pre, c, h)
-    parts = [_bound_subboxes(pre, c[s : s + size], h[s : s + size]) for s in range(0, c.shape[0], size)]
-    return _SubBounds(*(np.concatenate([getattr(p, f) for p in parts]) for f in _SubBounds.__dataclass_fields__))
+        return _bound_subboxes(pre, c, h, ic)
+    parts = [_bound_subboxes(pre, c[s : s + size], h[s : s + size], ic) for s in range(0, c.shape[0], size)]
+    return _SubBounds(
+        *(np.concatenate([getattr(p, f) for p in parts]) for f in _SubBounds.__dataclass_fields__)
+    )
+
+
+def _bounds_1d_grid(
+    pre: _Prepared, zlo: np.ndarray, zhi: np.ndarray, bnb: BranchAndBound
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray] | None:
+    """One-dimensional kernel inputs (S-DKL): bound once on a fine grid of intervals covering all boxes,
+    then each box's bound is the extreme over the grid intervals that cover it (a range-max query on a
+    sparse table). Sound because the covering intervals' union contains the box; the over-reach is at
+    most one grid step (lengthscale / grid_per_lengthscale) at each end. None if the grid would be too big."""
+    a, b = float(np.min(zlo)), float(np.max(zhi))
+    length = 1.0 / np.sqrt(2.0 * pre.gamma)
+    step = length / bnb.grid_per_lengthscale
+    G = max(1, int(np.ceil((b - a) / step)))
+    if G > 4 * zlo.shape[0] or G > 2**20:
+        return None
+    edges = a + step * np.arange(G + 1)
+    edges[-1] = max(b, edges[-1])
+    c = (0.5 * (edges[:-1] + edges[1:]))[:, None]
+    h = (0.5 * (edges[1:] - edges[:-1]))[:, None]
+    sb = _bound_in_slices(pre, c, h, bnb)
+    # covering index range [i0, i1]: edges[i0] <= zlo and edges[i1 + 1] >= zhi (fixed up after rounding)
+    i0 = np.clip(np.floor((zlo - a) / step).astype(np.int64), 0, G - 1)
+    i1 = np.clip(np.floor((zhi - a) / step).astype(np.int64), 0, G - 1)
+    for _ in range(2):
+        i0 = np.where(edges[i0] > zlo, np.maximum(i0 - 1, 0), i0)
+        i1 = np.where(edges[i1 + 1] < zhi, np.minimum(i1 + 1, G - 1), i1)
+    if not (np.all(edges[i0] <= zlo) and np.all(edges[i1 + 1] >= zhi)):
+        return None  # cannot happen for finite input; fall back to the direct bounds rather than guess
+    return (
+        _range_reduce(sb.mean_lo, i0, i1, np.minimum),
+        _range_reduce(sb.mean_hi, i0, i1, np.maximum),
+        np.maximum(_range_reduce(sb.var_lo, i0, i1, np.minimum), 0.0),
+        _range_reduce(sb.var_hi, i0, i1, np.maximum),
+    )
+
+
+def _range_reduce(values: np.ndarray, i0: np.ndarray, i1: np.ndarray, op: Any) -> np.ndarray:
+    """op over values[i0[k] : i1[k] + 1] for every k, via a sparse table (levels of 2^j-wide extremes)."""
+    table = [values]
+    width = 1
+    while 2 * width <= values.shape[0]:
+        prev = table[-1]
+        table.append(op(prev[:-width], prev[width:]))
+        width *= 2
+    span = i1 - i0 + 1
+    level = np.floor(np.log2(span)).astype(np.int64)
+    # guard the float log2 at exact powers of two
+    level = np.where((1 << (level + 1)) <= span, level + 1, level)
+    level = np.where((1 << level) > span, level - 1, level)
+    out = np.empty(i0.shape[0])
+    for j in np.unique(level):
+        sel = level == j
+        t = table[int(j)]
+        out[sel] = op(t[i0[sel]], t[i1[sel] - (1 << int(j)) + 1])
+    return out
 
 
 def _gp_box_bounds(
@@ -329,6 +406,10 @@ def _gp_box_bounds(
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """Standardised (mu_lo, mu_hi, var_lo, var_hi) over the kernel-input boxes [zlo, zhi] (N, p)."""
     N = zlo.shape[0]
+    if zlo.shape[1] == 1 and N >= 64 and bnb.grid_per_lengthscale > 0:
+        grid = _bounds_1d_grid(pre, zlo[:, 0], zhi[:, 0], bnb)
+        if grid is not None:
+            return grid
     out = [np.empty(N) for _ in range(4)]
     for s in range(0, N, bnb.chunk_boxes):
         e = min(N, s + bnb.chunk_boxes)
@@ -365,7 +446,7 @@ def _bnb_chunk(
     h = 0.5 * (zhi - zlo)
     m_scale = np.sqrt(pre.s2)
     for rnd in range(bnb.max_rounds + 1):
-        sb = _bound_in_slices(pre, c, h, bnb.chunk_boxes)
+        sb = _bound_in_slices(pre, c, h, bnb)
         active = np.zeros(n_box, dtype=bool)
         active[owner] = True
         r_m_hi, r_m_lo = frz_m_hi.copy(), frz_m_lo.copy()
@@ -422,7 +503,9 @@ def _check_state_boxes(lower: Any, upper: Any, n: int, where: str) -> tuple[np.n
     lo = np.asarray(lower, dtype=np.float64)
     hi = np.asarray(upper, dtype=np.float64)
     if lo.ndim != 2 or lo.shape != hi.shape or lo.shape[1] != n:
-        raise DataError(f"{where}: lower and upper must both have shape (N, {n}); got {lo.shape} and {hi.shape}")
+        raise DataError(
+            f"{where}: lower and upper must both have shape (N, {n}); got {lo.shape} and {hi.shape}"
+        )
     if not (np.all(np.isfinite(lo)) and np.all(np.isfinite(hi))):
         raise DataError(f"{where}: box bounds must be finite numbers")
     if np.any(lo > hi):
@@ -550,7 +633,9 @@ def posterior_bounds(
     else:
         actions = getattr(model, "actions", None)
         if actions is None:
-            raise DataError(f"posterior_bounds needs a model with .actions or an ActionPosterior, got {type(model).__name__}")
+            raise DataError(
+                f"posterior_bounds needs a model with .actions or an ActionPosterior, got {type(model).__name__}"
+            )
         if not (0 <= int(action) < len(actions)):
             raise DataError(f"action {action} is out of range: the model has actions 0..{len(actions) - 1}")
         ap = actions[int(action)]

@@ -22,6 +22,7 @@ import numpy as np
 from dkl2prism.config import Task
 from dkl2prism.data import simulate, split_for_task
 from dkl2prism.errors import ConfigError
+from dkl2prism.learning.calibration import calibrate_action
 from dkl2prism.learning.model import LearnedModel, train_model
 from dkl2prism.systems import System
 
@@ -80,7 +81,7 @@ def run_accuracy(task: Task, kinds: list[str], n_test: int = 100_000, seed: int 
 
     Returns {kind: {"err_mu", "err_sigma", "coverage_2sigma", "z_max", ..., "train_s", "inflation",
     "holdout_coverage", "calibrated_ok", "raw": {the same figures without calibration},
-    "floor": {the same figures with the proposed additive floor instead of the inflation}}}.
+    "inflation_variant": {the same figures with a held-out inflation factor instead of the floor}}}.
     """
     system = task.system
     if not 0 <= action < system.n_actions:
@@ -93,22 +94,29 @@ def run_accuracy(task: Task, kinds: list[str], n_test: int = 100_000, seed: int 
         mcfg = dataclasses.replace(task.with_model_kind(kind).model, calibrate=True)
         model = train_model(mcfg, system, d_a, d_pred, d_hold, task.seed, progress)
         # One prediction serves all three variants: they differ only in the variance's scale or floor.
+        # The default calibration (applied in the model) is the additive floor; the inflation factor
+        # (calibration.md's simple fix) is recomputed on the same held-out set for comparison.
         x, f = _test_points(system, action, n_test, seed)
         mu, var_raw = model.uncalibrated().predict(x, action)
         raw = _figures(model, action, mu, var_raw, f)
-        cal = _figures(model, action, mu, var_raw * model.calibration.inflation[action][None, :], f)
+        xh, yh = d_hold.for_action(action)
+        mu_h, var_h = model.uncalibrated().predict(xh, action)
+        infl = calibrate_action(yh - mu_h, var_h, system.noise_var, np.random.default_rng(seed)).inflation
+        inflated = _figures(model, action, mu, var_raw * infl[None, :], f)
         floor = model.calibration.var_floor
-        floored = None if floor is None else _figures(model, action, mu, var_raw + floor[action][None, :], f)
+        cal = _figures(model, action, mu, var_raw + (0.0 if floor is None else floor[action][None, :]), f)
         cal.update({
             "train_s": model.train_s,
-            "inflation": model.calibration.inflation[action].tolist(),
+            "inflation": infl.tolist(),
             "holdout_coverage": model.calibration.holdout_coverage[action].tolist(),
             "holdout_coverage_raw": model.calibration.holdout_coverage_raw[action].tolist(),
             "holdout_coverage_min_all_actions": float(model.calibration.holdout_coverage.min()),
+            "holdout_msr": None if model.calibration.holdout_msr is None
+            else model.calibration.holdout_msr[action].tolist(),
             "calibrated_ok": model.calibrated_ok,
             "network_mse": None if model.network_mse is None else model.network_mse[action].tolist(),
             "raw": raw,
-            "floor": floored,
+            "inflation_variant": inflated,
             "var_floor": None if floor is None else floor[action].tolist(),
         })
         out[kind] = cal
@@ -116,10 +124,11 @@ def run_accuracy(task: Task, kinds: list[str], n_test: int = 100_000, seed: int 
 
 
 def format_accuracy_table(results: dict[str, dict[str, Any]]) -> str:
-    """A fixed-width table: err_mu, then err_sigma / 2σ coverage / max z raw, calibrated (inflation) and
-    with the proposed additive floor, the inflation factors, held-out coverage and training time."""
+    """A fixed-width table: err_mu, then err_sigma / 2σ coverage / max z raw, calibrated (the default
+    additive floor) and with an inflation factor instead, the inflation factors, held-out coverage and
+    training time."""
     head = (f"{'model':<8} {'err_mu':>7} | {'raw err_σ':>9} {'cov':>5} {'zmax':>6} | "
-            f"{'cal err_σ':>9} {'cov':>5} {'zmax':>6} | {'flr err_σ':>9} {'cov':>5} {'zmax':>6} | "
+            f"{'cal err_σ':>9} {'cov':>5} {'zmax':>6} | {'inf err_σ':>9} {'cov':>5} {'zmax':>6} | "
             f"{'inflation':<18} {'hold cov':>8} {'ok':>3} {'train s':>7}")
     lines = [head, "-" * len(head)]
 
@@ -132,7 +141,8 @@ def format_accuracy_table(results: dict[str, dict[str, Any]]) -> str:
         infl = ",".join(f"{c:.3g}" for c in r.get("inflation", []))
         hold = r.get("holdout_coverage", [float("nan")])
         lines.append(
-            f"{kind:<8} {r['err_mu']:>7.4f} | {part(r.get('raw', r))} | {part(r)} | {part(r.get('floor'))} | "
+            f"{kind:<8} {r['err_mu']:>7.4f} | {part(r.get('raw', r))} | {part(r)} | "
+            f"{part(r.get('inflation_variant'))} | "
             f"{infl:<18} {min(hold):>8.3f} {'yes' if r.get('calibrated_ok', False) else 'NO':>3} "
             f"{r.get('train_s', float('nan')):>7.1f}"
         )

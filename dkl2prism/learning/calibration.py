@@ -25,17 +25,23 @@ The factor is capped at ``MAX_INFLATION``; a cap that binds means the model cann
 inflation alone and shows up as low coverage.
 
 A better fix, measured but not applied (it needs one more field in the posterior contract): an
-*additive* variance floor v0_aj ≥ 0, var(x) -> var(x) + v0_aj, chosen the same way,
+*additive* variance floor v0_aj ≥ 0, var(x) -> var(x) + v0_aj, the larger of two held-out estimates,
 
-    v0_i := max(0, (y_i - μ(x_i))² / 4 - σ_v² - var(x_i)),   v0 = the ceil(q N)-th smallest v0_i.
+    quantile: v0_i := max(0, (y_i - μ(x_i))² / 4 - σ_v² - var(x_i)),  v0_q = the ceil(q N)-th smallest v0_i;
+    moment:   e_i := (y_i - μ(x_i))² - σ_v² - var(x_i),  v0_m = max(0, mean(e) + 2 sd(e) / sqrt(N)).
 
-Why it fits DKL better: DKL's error is mostly the frozen network's own error g(x) - f(x), which the GP
-cannot see (in feature space the training points are dense, so the posterior variance is small
-everywhere). That error has roughly constant size over X, i.e. it is an additive term, and a
-multiplicative factor must blow up the variance far from data to cover it near data. Measured on 2D
-(action a1, 50,000 test points against f): S-DKL inflation err_σ 0.0296, coverage 0.942, max z 5.2;
-floor err_σ 0.0137, coverage 0.949, max z 4.8. ``var_floor`` and its cross-fitted coverage are
-recorded so that the pipeline can switch once the contract has the field.
+The moment estimate matters because the 2σ test on *noisy* targets is weak when var ≪ σ_v²: a quantile
+of e + v is dominated by the noise v, while the mean of (y - μ)² - σ_v² estimates E[(f - μ)²] without
+bias (the known noise is subtracted exactly); the 2-standard-error margin makes it an upper confidence
+bound. Measured (calibration.md set-up; S-DKL, action 0, 50,000 test points against f): 2D inflation
+err_σ 0.0296 / coverage 0.942; floor err_σ 0.0145 / coverage 0.967. Dubins: see the report.
+
+Why an additive floor fits DKL better: DKL's error is mostly the frozen network's own error
+g(x) - f(x), which the GP cannot see (in feature space the training points are dense, so the posterior
+variance is small everywhere). That error has roughly constant size over X, i.e. it is an additive
+term, and a multiplicative factor must blow the variance up far from data to cover it near data.
+``var_floor`` and its cross-fitted coverage are recorded so that the pipeline can switch once the
+contract has the field.
 """
 
 from __future__ import annotations
@@ -61,6 +67,9 @@ class CalibrationRecord:
     calibrated: bool  # was inflation applied
     var_floor: np.ndarray | None = None  # (A, n) proposed additive floor (recorded, not applied)
     holdout_coverage_floor: np.ndarray | None = None  # (A, n) cross-fitted coverage with the floor
+    # (A, n) mean of (y - μ)² / (c var + σ_v²) on the held-out set: ≈ 1 when honest, > 1 over-confident.
+    # Unlike the 2σ share it is not blinded by the noise when var ≪ σ_v² (see moment_floor).
+    holdout_msr: np.ndarray | None = None
 
     @property
     def calibrated_ok(self) -> bool:
@@ -77,6 +86,7 @@ class CalibrationRecord:
             "var_floor": None if self.var_floor is None else self.var_floor.tolist(),
             "holdout_coverage_floor": None if self.holdout_coverage_floor is None
             else self.holdout_coverage_floor.tolist(),
+            "holdout_msr": None if self.holdout_msr is None else self.holdout_msr.tolist(),
         }
 
     @staticmethod
@@ -90,6 +100,7 @@ class CalibrationRecord:
             calibrated=bool(d["calibrated"]),
             var_floor=_opt_array(d.get("var_floor")),
             holdout_coverage_floor=_opt_array(d.get("holdout_coverage_floor")),
+            holdout_msr=_opt_array(d.get("holdout_msr")),
         )
 
 
@@ -127,6 +138,12 @@ class ActionCalibration:
     coverage: np.ndarray  # cross-fitted, with the inflation
     var_floor: np.ndarray
     coverage_floor: np.ndarray  # cross-fitted, with the additive floor
+    msr: np.ndarray  # mean (y - μ)² / (c var + σ_v²) with the inflation c
+
+
+def mean_standardised_square(resid: np.ndarray, var: np.ndarray, noise_var: np.ndarray) -> np.ndarray:
+    """mean_i r_i² / (var_i + σ_v²) per column (var already including any calibration)."""
+    return np.mean(resid**2 / (var + noise_var[None, :]), axis=0)
 
 
 def required_floor(resid: np.ndarray, var: np.ndarray, noise_var: np.ndarray) -> np.ndarray:
@@ -141,25 +158,48 @@ def floor_for(v_i: np.ndarray, target: float = NOMINAL_COVERAGE) -> np.ndarray:
     return np.partition(v_i, k, axis=0)[k]
 
 
-def _cross_fit(c_i: np.ndarray, choose: Callable[[np.ndarray], np.ndarray], perm: np.ndarray) -> np.ndarray:
+def moment_floor(resid: np.ndarray, var: np.ndarray, noise_var: np.ndarray) -> np.ndarray:
+    """Upper confidence bound on E[(f - μ)² - var]: mean + 2 standard errors of r² - σ_v² - var, ≥ 0."""
+    e = resid**2 - noise_var[None, :] - var
+    n = e.shape[0]
+    se = e.std(axis=0, ddof=1) / np.sqrt(n) if n > 1 else np.zeros(e.shape[1])
+    return np.maximum(0.0, e.mean(axis=0) + 2.0 * se)
+
+
+def proposed_floor(resid: np.ndarray, var: np.ndarray, noise_var: np.ndarray) -> np.ndarray:
+    """The additive floor: max of the quantile and the moment estimates (module docstring)."""
+    return np.maximum(floor_for(required_floor(resid, var, noise_var)), moment_floor(resid, var, noise_var))
+
+
+def _cross_fit(resid: np.ndarray, var: np.ndarray, noise_var: np.ndarray, perm: np.ndarray,
+               choose: Callable[[np.ndarray, np.ndarray, np.ndarray], np.ndarray],
+               needed: Callable[[np.ndarray, np.ndarray, np.ndarray], np.ndarray]) -> np.ndarray:
     """Mean of the two out-of-fold shares: choose on one half, measure on the other."""
-    half = c_i.shape[0] // 2
-    fold_a, fold_b = c_i[perm[:half]], c_i[perm[half:]]
+    half = resid.shape[0] // 2
     if half == 0:
-        return coverage_at(c_i, choose(c_i))
-    return 0.5 * (coverage_at(fold_b, choose(fold_a)) + coverage_at(fold_a, choose(fold_b)))
+        return coverage_at(needed(resid, var, noise_var), choose(resid, var, noise_var))
+    shares = []
+    for fit, test in ((perm[:half], perm[half:]), (perm[half:], perm[:half])):
+        level = choose(resid[fit], var[fit], noise_var)
+        shares.append(coverage_at(needed(resid[test], var[test], noise_var), level))
+    return 0.5 * (shares[0] + shares[1])
+
+
+def _inflation(resid: np.ndarray, var: np.ndarray, noise_var: np.ndarray) -> np.ndarray:
+    return inflation_for(required_inflation(resid, var, noise_var))
 
 
 def calibrate_action(resid: np.ndarray, var: np.ndarray, noise_var: np.ndarray, rng: np.random.Generator
                      ) -> ActionCalibration:
     """Inflation, raw and cross-fitted coverage, and the proposed floor for one action."""
     c_i = required_inflation(resid, var, noise_var)
-    v_i = required_floor(resid, var, noise_var)
     perm = rng.permutation(c_i.shape[0])
+    c = inflation_for(c_i)
     return ActionCalibration(
-        inflation=inflation_for(c_i),
+        inflation=c,
         coverage_raw=coverage_at(c_i, np.ones(c_i.shape[1])),
-        coverage=_cross_fit(c_i, inflation_for, perm),
-        var_floor=floor_for(v_i),
-        coverage_floor=_cross_fit(v_i, floor_for, perm),
+        coverage=_cross_fit(resid, var, noise_var, perm, _inflation, required_inflation),
+        var_floor=proposed_floor(resid, var, noise_var),
+        coverage_floor=_cross_fit(resid, var, noise_var, perm, proposed_floor, required_floor),
+        msr=mean_standardised_square(resid, c[None, :] * var, noise_var),
     )

@@ -37,7 +37,7 @@ from torch import nn
 from dkl2prism.config import MODEL_KINDS, ModelConfig
 from dkl2prism.data import Dataset
 from dkl2prism.errors import CalibrationWarning, ConfigError, DataError, RunDirError
-from dkl2prism.learning.calibration import CalibrationRecord, calibrate_action
+from dkl2prism.learning.calibration import CalibrationRecord, calibrate_action, mean_standardised_square
 from dkl2prism.learning.gp import GPHyper, group_by_size, posterior_arrays, stable_hyper, train_batch_gp
 from dkl2prism.learning.networks import build_sequential, layer_sizes, train_networks
 from dkl2prism.learning.posterior import ActionPosterior, DimPosterior, network_forward
@@ -93,9 +93,14 @@ class LearnedModel:
         cal = self.calibration
         cov = cal.holdout_coverage
         a, j = np.unravel_index(int(np.argmin(cov)), cov.shape)
-        how = "variance inflation" if cal.calibrated else "no calibration (model.calibrate = false)"
+        if cal.calibrated and cal.var_floor is not None:
+            how = f"additive variance floor, max {float(np.max(cal.var_floor)):.3g}"
+        else:
+            how = "no calibration (model.calibrate = false)"
         line = (f"held-out 2σ coverage min {cov.min():.3f} (action {self.action_names[a]}, dim {j}; raw "
-                f"{cal.holdout_coverage_raw.min():.3f}; {how}, inflation max {cal.inflation.max():.3g})")
+                f"{cal.holdout_coverage_raw.min():.3f}; {how})")
+        if cal.holdout_msr is not None:
+            line += f"; held-out mean squared z max {cal.holdout_msr.max():.2f} (1 when honest)"
         if self.calibrated_ok:
             return line
         return (f"WARNING: the learned model is over-confident: {line} is below the required "
@@ -123,11 +128,11 @@ class LearnedModel:
         return np.concatenate([p[0] for p in parts]), np.concatenate([p[1] for p in parts])
 
     def uncalibrated(self) -> LearnedModel:
-        """The same model with the inflation removed (var_scale = out_scale^2): the raw posterior."""
+        """The same model with the calibration removed (var_scale = out_scale^2, no floor): the raw posterior."""
         actions = tuple(
             ActionPosterior(
                 network=ap.network,
-                dims=tuple(dataclasses.replace(dp, var_scale=dp.out_scale**2) for dp in ap.dims),
+                dims=tuple(dataclasses.replace(dp, var_scale=dp.out_scale**2, var_floor=0.0) for dp in ap.dims),
             )
             for ap in self.actions
         )
@@ -198,8 +203,16 @@ def train_model(model_cfg: ModelConfig, system: System, d_a: Dataset, d_pred: Da
         data = [src.for_action(a) for a in range(n_act)]
         say(f"{kind}: pretraining {n_act} networks {n}-{'-'.join(map(str, model_cfg.hidden))}-{n} "
             f"on {'D_pred' if network_on_pred_only(kind) else 'D_a'} ({sum(len(d[0]) for d in data)} points)")
+        epochs = model_cfg.epochs
+        if network_on_pred_only(kind):
+            # The same number of optimiser steps as the full kind: an "-L" network sees fewer points,
+            # not less training (otherwise it would be under-trained, not data-limited).
+            bs = model_cfg.batch_size
+            steps_full = -(-min(len(d_a.for_action(a)[0]) for a in range(n_act)) // bs)
+            steps_l = -(-min(len(d[0]) for d in data) // bs)
+            epochs = max(1, epochs * steps_full // max(1, steps_l))
         trained, mse = train_networks([d[0] for d in data], [d[1] for d in data], model_cfg.hidden,
-                                      model_cfg.epochs, model_cfg.batch_size, model_cfg.lr, seed, say)
+                                      epochs, model_cfg.batch_size, model_cfg.lr, seed, say)
         nets = list(trained)
 
     # GP inputs and standardised targets for every (action, dim) pair, flattened as index a * n + j.
@@ -252,7 +265,9 @@ def train_model(model_cfg: ModelConfig, system: System, d_a: Dataset, d_pred: Da
     cov_raw = np.zeros((n_act, n))
     cov_cal = np.zeros((n_act, n))
     floor = np.zeros((n_act, n))
+    applied = np.zeros((n_act, n))  # the floor actually added to the variance
     cov_floor = np.zeros((n_act, n))
+    msr = np.zeros((n_act, n))
     n_hold = np.zeros(n_act, dtype=np.int64)
     for a in range(n_act):
         xh, yh = d_hold.for_action(a)
@@ -262,22 +277,28 @@ def train_model(model_cfg: ModelConfig, system: System, d_a: Dataset, d_pred: Da
         cov_raw[a] = cal.coverage_raw
         floor[a], cov_floor[a] = cal.var_floor, cal.coverage_floor
         if model_cfg.calibrate:
-            infl[a], cov_cal[a] = cal.inflation, cal.coverage
+            # The additive floor (calibration.py): honest where the held-out 2σ test on noisy targets
+            # cannot see errors below the noise, and tighter than inflation (measured in BENCHMARKS.md).
+            applied[a] = cal.var_floor
+            cov_cal[a] = cal.coverage_floor
+            msr[a] = mean_standardised_square(yh - mu, var + cal.var_floor[None, :], nv)
         else:
             cov_cal[a] = cal.coverage_raw
+            msr[a] = mean_standardised_square(yh - mu, var, nv)
     actions = tuple(
         ActionPosterior(network=ap.network, dims=tuple(
-            dataclasses.replace(dp, var_scale=dp.out_scale**2 * float(infl[a, dp.dim])) for dp in ap.dims
+            dataclasses.replace(dp, var_scale=dp.out_scale**2 * float(infl[a, dp.dim]),
+                                var_floor=float(applied[a, dp.dim])) for dp in ap.dims
         ))
         for a, ap in enumerate(actions_raw)
     )
     record = CalibrationRecord(inflation=infl, holdout_coverage_raw=cov_raw, holdout_coverage=cov_cal,
                                n_holdout=n_hold, coverage_required=model_cfg.coverage_required,
                                calibrated=model_cfg.calibrate, var_floor=floor,
-                               holdout_coverage_floor=cov_floor)
+                               holdout_coverage_floor=cov_floor, holdout_msr=msr)
     train_s = time.perf_counter() - t0
     say(f"{kind}: trained in {train_s:.1f} s; held-out 2σ coverage min {cov_cal.min():.3f} "
-        f"(raw {cov_raw.min():.3f}), inflation max {infl.max():.2f}")
+        f"(raw {cov_raw.min():.3f}), variance floor max {applied.max():.3g}")
     return LearnedModel(kind=kind, action_names=tuple(system.action_names), actions=actions, noise_var=nv,
                         calibration=record, train_s=train_s, network_mse=mse)
 
@@ -304,6 +325,7 @@ def _save(model: LearnedModel, directory: Path) -> Path:
                     "dim": dp.dim, "kernel_input": dp.kernel_input, "lengthscale": dp.lengthscale,
                     "outputscale": dp.outputscale, "noise": dp.noise, "out_shift": dp.out_shift,
                     "out_scale": dp.out_scale, "var_scale": dp.var_scale, "mean_net": dp.mean_net,
+                    "var_floor": dp.var_floor,
                 })
             net_meta: dict[str, object] | None = None
             if ap.network is not None:
@@ -378,7 +400,7 @@ def load_model(directory: str | Path) -> LearnedModel:
                     lengthscale=float(dm["lengthscale"]), outputscale=float(dm["outputscale"]),
                     noise=float(dm["noise"]), out_shift=float(dm["out_shift"]),
                     out_scale=float(dm["out_scale"]), var_scale=float(dm["var_scale"]),
-                    mean_net=bool(dm["mean_net"]),
+                    mean_net=bool(dm["mean_net"]), var_floor=float(dm.get("var_floor", 0.0)),
                 ))
             actions.append(ActionPosterior(network=net, dims=tuple(dims)))
         mse = man.get("network_mse")

@@ -3,7 +3,7 @@
 For action a and output dimension j the model's posterior of f_j(x, a) is
 
     mean(x) = m0(x) + out_shift + out_scale * k(z(x), Z) @ alpha
-    var(x)  = var_scale * (s2 - k(z(x), Z) @ (K + noise I)^{-1} @ k(Z, z(x)))
+    var(x)  = var_scale * (s2 - k(z(x), Z) @ (K + noise I)^{-1} @ k(Z, z(x))) + var_floor
 
 with the scaled squared-exponential kernel k(z, z') = s2 * exp(-|z - z'|^2 / (2 l^2)) on kernel inputs
 z(x), training kernel inputs Z (m, p), alpha = (K + noise I)^{-1} y_train (y_train standardised by
@@ -15,7 +15,8 @@ out_shift/out_scale), and L the lower Cholesky factor of K + noise I. Which z(x)
 - "net_j":   z(x) = g(x)_j, output j only (S-DKL), p = 1
 
 and ``mean_net``: m0(x) = g(x)_j for NN-GP (the network predicts the mean; the GP the residual), else 0.
-``var_scale`` = out_scale**2 * calibration inflation (>= out_scale**2 when calibrated). ``network`` is a
+``var_scale`` = out_scale**2 * calibration inflation (>= out_scale**2 when calibrated) and ``var_floor`` ≥ 0
+an additive calibration floor (see learning/calibration.py). ``network`` is a
 plain ``nn.Sequential`` of Linear/ReLU on raw states x (any input/output normalisation folded into its
 first and last Linear layers), so the bounds stage can relax it.
 """
@@ -45,6 +46,7 @@ class DimPosterior:
     out_scale: float
     var_scale: float
     mean_net: bool = False  # NN-GP: add g(x)_j to the mean
+    var_floor: float = 0.0  # additive calibration floor on the variance (raw units)
 
     def __post_init__(self) -> None:
         if self.kernel_input not in KERNEL_INPUTS:
@@ -54,6 +56,8 @@ class DimPosterior:
             raise ValueError("alpha and chol must match z_train's number of rows")
         if not (self.lengthscale > 0 and self.outputscale > 0 and self.noise > 0 and self.var_scale > 0):
             raise ValueError("kernel hyper-parameters must be positive")
+        if not (np.isfinite(self.var_floor) and self.var_floor >= 0):
+            raise ValueError("var_floor must be a finite number >= 0")
 
     def kernel(self, z: np.ndarray) -> np.ndarray:
         """k(z, Z) of shape (N, m) for kernel inputs z of shape (N, p)."""
@@ -71,7 +75,7 @@ class DimPosterior:
         kz = self.kernel(z)
         mean = self.out_shift + self.out_scale * (kz @ self.alpha)
         v = solve_triangular(self.chol, kz.T, lower=True)
-        var = self.var_scale * np.maximum(self.outputscale - np.sum(v * v, axis=0), 0.0)
+        var = self.var_scale * np.maximum(self.outputscale - np.sum(v * v, axis=0), 0.0) + self.var_floor
         return mean, var
 
 

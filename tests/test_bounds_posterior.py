@@ -1,0 +1,280 @@
+"""Posterior mean/variance bounds over boxes: sampled soundness per kernel input, exact small cases."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import pytest
+import torch
+from torch import nn
+
+from dkl2prism.bounds.crown import relax_network
+from dkl2prism.bounds.kernel import (
+    NO_SPLITTING,
+    BranchAndBound,
+    action_posterior_bounds,
+    posterior_bounds,
+)
+from dkl2prism.errors import DataError
+from dkl2prism.learning.posterior import ActionPosterior, DimPosterior, network_forward
+
+
+def make_dim(
+    z: np.ndarray,
+    y: np.ndarray,
+    kind: str,
+    j: int,
+    lengthscale: float,
+    s2: float = 1.3,
+    noise: float = 0.01,
+    out_shift: float = 0.3,
+    out_scale: float = 1.7,
+    var_scale: float = 3.1,
+    mean_net: bool = False,
+) -> DimPosterior:
+    """Posterior with alpha and the Cholesky factor computed in float64 from the given hyper-parameters."""
+    d2 = np.sum((z[:, None, :] - z[None, :, :]) ** 2, axis=2)
+    K = s2 * np.exp(-d2 / (2 * lengthscale**2)) + noise * np.eye(z.shape[0])
+    L = np.linalg.cholesky(K)
+    alpha = np.linalg.solve(K, (y - out_shift) / out_scale)
+    return DimPosterior(
+        kind, j, z, alpha, L, lengthscale, s2, noise, out_shift, out_scale, var_scale, mean_net
+    )
+
+
+def make_net(seed: int) -> nn.Sequential:
+    torch.manual_seed(seed)
+    return nn.Sequential(nn.Linear(3, 32), nn.ReLU(), nn.Linear(32, 32), nn.ReLU(), nn.Linear(32, 3))
+
+
+def make_action(kind: str, seed: int, m: int = 120) -> ActionPosterior:
+    rng = np.random.default_rng(seed)
+    X = rng.uniform(-1, 1, (m, 3))
+    net = make_net(seed) if kind != "gp" else None
+    G = network_forward(net, X) if net is not None else None
+    dims = []
+    for j in range(3):
+        y = np.sin(3 * X[:, j]) + X[:, (j + 1) % 3] ** 2 + 0.05 * rng.standard_normal(m)
+        scale = -1.4 if j == 1 else 1.2  # a negative output scale swaps the mean's ends
+        if kind in ("gp", "nngp"):
+            resid = y - G[:, j] if (kind == "nngp" and G is not None) else y
+            dims.append(make_dim(X, resid, "state", j, 0.5, out_scale=scale, mean_net=kind == "nngp"))
+        elif kind == "f-dkl":
+            assert G is not None
+            dims.append(make_dim(G, y, "net_all", j, 0.3, out_scale=scale))
+        else:
+            assert G is not None
+            dims.append(make_dim(G[:, j : j + 1], y, "net_j", j, 0.1, out_scale=scale))
+    return ActionPosterior(net, tuple(dims))
+
+
+def boxes(seed: int, N: int) -> tuple[np.ndarray, np.ndarray]:
+    rng = np.random.default_rng(seed)
+    lo = rng.uniform(-1.1, 0.9, (N, 3))
+    w = rng.uniform(0.0, 0.25, (N, 3))
+    w[: N // 10] = 0.0  # points
+    w[N // 10 : N // 5, 1] = 1e-10  # thin
+    return lo, lo + w
+
+
+def count_outside(
+    ap: ActionPosterior, lo: np.ndarray, hi: np.ndarray, pb, S: int, seed: int
+) -> tuple[int, ...]:
+    rng = np.random.default_rng(seed)
+    N, n = lo.shape
+    x = lo[:, None, :] + (hi - lo)[:, None, :] * rng.uniform(size=(N, S, n))
+    x[:, 0], x[:, 1] = lo, hi
+    mu, var = ap.predict(x.reshape(-1, n))
+    mu, var = mu.reshape(N, S, n), var.reshape(N, S, n)
+    return (
+        int(np.sum(mu < pb.mean_lo[:, None])),
+        int(np.sum(mu > pb.mean_hi[:, None])),
+        int(np.sum(var < pb.var_lo[:, None])),
+        int(np.sum(var > pb.var_hi[:, None])),
+    )
+
+
+@pytest.mark.parametrize("kind", ["gp", "nngp", "f-dkl", "s-dkl"])
+def test_sampled_posterior_inside_bounds(kind: str) -> None:
+    ap = make_action(kind, seed=1)
+    lo, hi = boxes(2, 120)
+    pb = action_posterior_bounds(ap, lo, hi)
+    assert pb.mean_lo.shape == (120, 3)
+    assert np.all(pb.mean_lo <= pb.mean_hi) and np.all(0 <= pb.var_lo) and np.all(pb.var_lo <= pb.var_hi)
+    # 120 boxes x 300 points x 3 dims ~ 1.1e5 values per bound kind
+    assert count_outside(ap, lo, hi, pb, S=300, seed=3) == (0, 0, 0, 0)
+    # without splitting the bounds are looser but still sound
+    pb0 = action_posterior_bounds(ap, lo, hi, bnb=NO_SPLITTING)
+    assert count_outside(ap, lo, hi, pb0, S=100, seed=4) == (0, 0, 0, 0)
+    assert np.all(pb.mean_hi - pb.mean_lo <= pb0.mean_hi - pb0.mean_lo + 1e-9)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("kind", ["gp", "f-dkl", "s-dkl"])
+def test_sampled_posterior_inside_bounds_many(kind: str) -> None:
+    ap = make_action(kind, seed=5, m=200)
+    lo, hi = boxes(6, 400)
+    pb = action_posterior_bounds(ap, lo, hi)
+    assert count_outside(ap, lo, hi, pb, S=900, seed=7) == (0, 0, 0, 0)  # ~1.1e6 values per bound kind
+
+
+def test_tightness_against_sampled_range() -> None:
+    """Not soundness but a regression guard: on small boxes the bounds are close to the sampled range."""
+    ap = make_action("gp", seed=1)
+    rng = np.random.default_rng(8)
+    lo = rng.uniform(-0.8, 0.7, (60, 3))
+    hi = lo + 0.05
+    pb = action_posterior_bounds(ap, lo, hi)
+    x = lo[:, None, :] + (hi - lo)[:, None, :] * rng.uniform(size=(60, 400, 3))
+    mu, var = ap.predict(x.reshape(-1, 3))
+    mu, var = mu.reshape(60, 400, 3), var.reshape(60, 400, 3)
+    seen = (mu.max(1) - mu.min(1)).mean()
+    assert (pb.mean_hi - pb.mean_lo).mean() < 1.5 * seen + 1e-3
+    assert (pb.var_hi - pb.var_lo).mean() < 2.0 * (var.max(1) - var.min(1)).mean() + 1e-3
+
+
+def test_one_training_point_exact() -> None:
+    # mu(z) = a s2 exp(-(z - 0)^2 / (2 l^2)), a = y / (s2 + noise); on [-0.5, 1] the max is at 0 and the min
+    # at 1; var(z) = s2 - k(z)^2 / (s2 + noise): min at 0, max at 1.
+    s2, noise, l, y = 2.0, 0.5, 0.7, 1.5
+    dp = DimPosterior(
+        "state",
+        0,
+        np.zeros((1, 1)),
+        np.array([y / (s2 + noise)]),
+        np.array([[np.sqrt(s2 + noise)]]),
+        l,
+        s2,
+        noise,
+        0.0,
+        1.0,
+        1.0,
+    )
+    ap = ActionPosterior(None, (dp,))
+    deep = BranchAndBound(max_rounds=12, rel_tol=0.0, abs_tol=1e-4)
+    mlo, mhi, vlo, vhi = posterior_bounds(ap, 0, 0, np.array([[-0.5]]), np.array([[1.0]]), bnb=deep)
+    a = y / (s2 + noise)
+    k1 = s2 * np.exp(-1.0 / (2 * l * l))
+    exact = (a * k1, a * s2, s2 - s2 * s2 / (s2 + noise), s2 - k1 * k1 / (s2 + noise))
+    assert mlo[0] <= exact[0] <= mlo[0] + 0.02 and mhi[0] - 0.02 <= exact[1] <= mhi[0]
+    assert vlo[0] <= exact[2] <= vlo[0] + 0.02 and vhi[0] - 0.02 <= exact[3] <= vhi[0]
+    # a point box: bounds collapse onto the value (up to the float margins)
+    mlo, mhi, vlo, vhi = posterior_bounds(ap, 0, 0, np.array([[0.0]]), np.array([[0.0]]))
+    assert mlo[0] <= a * s2 <= mhi[0] and mhi[0] - mlo[0] < 1e-8
+    assert vlo[0] <= exact[2] <= vhi[0] and vhi[0] - vlo[0] < 1e-7
+
+
+def test_scale_shift_and_sign() -> None:
+    ap = make_action("gp", seed=2)
+    lo, hi = boxes(9, 30)
+    pb = action_posterior_bounds(ap, lo, hi)
+    flipped = tuple(dataclasses.replace(d, out_scale=-d.out_scale, alpha=-d.alpha) for d in ap.dims)
+    pf = action_posterior_bounds(ActionPosterior(None, flipped), lo, hi)
+    # out_scale * mu is unchanged by flipping both signs
+    np.testing.assert_allclose(pf.mean_lo, pb.mean_lo, atol=1e-9)
+    np.testing.assert_allclose(pf.mean_hi, pb.mean_hi, atol=1e-9)
+    np.testing.assert_allclose(pf.var_hi, pb.var_hi, atol=1e-12)
+
+
+def test_model_with_actions_and_single_dim_api() -> None:
+    ap = make_action("s-dkl", seed=3)
+
+    @dataclasses.dataclass(frozen=True)
+    class Model:
+        actions: tuple[ActionPosterior, ...]
+
+    lo, hi = boxes(10, 20)
+    full = action_posterior_bounds(ap, lo, hi)
+    one = posterior_bounds(Model((ap, ap)), 1, 2, lo, hi)
+    np.testing.assert_allclose(one[0], full.mean_lo[:, 2])
+    np.testing.assert_allclose(one[3], full.var_hi[:, 2])
+    with pytest.raises(DataError, match="action 5 is out of range"):
+        posterior_bounds(Model((ap,)), 5, 0, lo, hi)
+    with pytest.raises(DataError, match="dim 3 is out of range"):
+        posterior_bounds(ap, 0, 3, lo, hi)
+
+
+def test_child_relaxation_reuse_is_sound() -> None:
+    ap = make_action("f-dkl", seed=4)
+    lo, hi = boxes(11, 40)
+    assert ap.network is not None
+    R = relax_network(ap.network, lo, hi)
+    mid = 0.5 * (lo + hi)
+    c_lo, c_hi = lo.copy(), hi.copy()
+    c_hi[:, 2] = mid[:, 2]
+    child = R.on_boxes(np.arange(40), c_lo, c_hi)
+    pb = action_posterior_bounds(ap, c_lo, c_hi, relaxation=child)
+    assert count_outside(ap, c_lo, c_hi, pb, S=200, seed=12) == (0, 0, 0, 0)
+    with pytest.raises(DataError, match="other boxes"):
+        action_posterior_bounds(ap, lo - 1.0, hi, relaxation=R)
+
+
+def test_bad_posterior_and_boxes_raise() -> None:
+    ap = make_action("gp", seed=5)
+    lo, hi = boxes(12, 5)
+    bad = dataclasses.replace(ap.dims[0], chol=ap.dims[0].chol * 1.01)
+    with pytest.raises(DataError, match="not the lower Cholesky factor"):
+        action_posterior_bounds(ActionPosterior(None, (bad,) + ap.dims[1:]), lo, hi)
+    with pytest.raises(DataError, match="shape"):
+        action_posterior_bounds(ap, lo[:, :2], hi[:, :2])
+    with pytest.raises(DataError, match="lower > upper"):
+        action_posterior_bounds(ap, hi + 1.0, hi)
+    with pytest.raises(DataError, match="max_rounds"):
+        BranchAndBound(max_rounds=-1)
+
+
+@pytest.mark.parametrize("kind", ["gp", "s-dkl"])
+def test_interval_cholesky_and_deep_splitting_are_sound(kind: str) -> None:
+    ap = make_action(kind, seed=13)
+    lo, hi = boxes(14, 80)
+    for bnb in (
+        BranchAndBound(interval_cholesky=True),
+        BranchAndBound(max_rounds=6, rel_tol=0.0, abs_tol=0.0),
+    ):
+        pb = action_posterior_bounds(ap, lo, hi, bnb=bnb)
+        assert count_outside(ap, lo, hi, pb, S=300, seed=15) == (0, 0, 0, 0)
+
+
+def test_branch_and_bound_takes_extreme_over_all_sub_boxes() -> None:
+    # Two bumps of nearly equal height at either end of one box: the bound must cover the higher one even
+    # though the other one is found first (the centre is nearer to it).
+    z = np.array([[-1.0], [1.0]])
+    dp = make_dim(z, np.array([1.0, 1.02]), "state", 0, 0.2, s2=1.0, noise=1e-4, out_shift=0.0, out_scale=1.0)
+    ap = ActionPosterior(None, (dp,))
+    lo, hi = np.array([[-1.1]]), np.array([[1.05]])
+    mlo, mhi, _, _ = posterior_bounds(ap, 0, 0, lo, hi, bnb=BranchAndBound(max_rounds=8))
+    xs = np.linspace(-1.1, 1.05, 20001)[:, None]
+    mu, _ = ap.predict(xs)
+    assert mhi[0] >= mu.max() and mlo[0] <= mu.min()
+    assert mhi[0] - mu.max() < 0.01
+
+
+def test_one_dimensional_grid_path_is_sound_and_tight() -> None:
+    # S-DKL with many cells: the shared 1-D grid path (many boxes, few grid intervals)
+    ap = make_action("s-dkl", seed=16)
+    rng = np.random.default_rng(17)
+    lo = rng.uniform(-1.0, 0.9, (3000, 3))
+    hi = lo + rng.uniform(0.0, 0.1, (3000, 3))
+    hi[:100] = lo[:100]  # points
+    direct = BranchAndBound(grid_per_lengthscale=0)
+    grid = BranchAndBound()
+    pg = action_posterior_bounds(ap, lo, hi, bnb=grid)
+    assert count_outside(ap, lo, hi, pg, S=40, seed=18) == (0, 0, 0, 0)  # 3.6e5 values per bound kind
+    # on proper boxes the grid costs little tightness against per-box branch and bound (point boxes get
+    # the width of one grid step instead)
+    pd = action_posterior_bounds(ap, lo[100:300], hi[100:300], bnb=direct)
+    w_grid = np.mean(pg.mean_hi[100:300] - pg.mean_lo[100:300])
+    assert w_grid <= 1.2 * np.mean(pd.mean_hi - pd.mean_lo) + 1e-6
+
+
+def test_range_reduce_matches_brute_force() -> None:
+    from dkl2prism.bounds.kernel import _range_reduce
+
+    rng = np.random.default_rng(19)
+    values = rng.standard_normal(1000)
+    i0 = rng.integers(0, 1000, 5000)
+    i1 = np.minimum(i0 + rng.integers(0, 1000, 5000), 999)
+    got = _range_reduce(values, i0, i1, np.maximum)
+    want = np.array([values[a : b + 1].max() for a, b in zip(i0, i1)])
+    np.testing.assert_array_equal(got, want)

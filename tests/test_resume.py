@@ -1,0 +1,380 @@
+"""Nothing lost: runs interrupted mid-stage (SIGINT, SIGKILL) resume to the identical result; two runs with the
+same seed give bit-identical files; changing one setting recomputes only the stages that depend on it.
+
+The runs are real ``python -m dkl2prism run`` processes on the tiny fixture task (sys2d, plain GP, 64 cells,
+a few seconds each). To interrupt a run inside a given stage deterministically, the CLI's test hook is used:
+with ``DKL2PRISM_TEST_STOP_AT=<stage>`` the process writes ``DKL2PRISM_TEST_STOP_FILE`` when the stage starts
+and waits there, and the test then sends the signal. One case interrupts real work (the GP training) instead.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pytest
+
+from dkl2prism.cli import EXIT_INTERRUPTED, main
+from dkl2prism.errors import RunDirError
+from dkl2prism.io.rundir import RunDir
+
+ROOT = Path(__file__).resolve().parents[1]
+FIXTURES = Path(__file__).resolve().parent / "fixtures"
+TINY = FIXTURES / "tiny.toml"
+OUTPUTS = ("imdp.drn", "imdp.tra", "imdp.lab", "imdp.sta")
+
+
+def command(out: Path, task: Path = TINY) -> list[str]:
+    return [sys.executable, "-m", "dkl2prism", "run", str(task), "--out", str(out), "--no-plots"]
+
+
+def env(**extra: str) -> dict[str, str]:
+    e = {k: v for k, v in os.environ.items() if not k.startswith("DKL2PRISM_TEST_")}
+    e.update(MPLBACKEND="Agg", **extra)
+    return e
+
+
+def run_to_end(out: Path, task: Path = TINY, **extra_env: str) -> str:
+    """A complete run in a fresh process; returns its stderr (the stage log)."""
+    proc = subprocess.run(command(out, task), cwd=ROOT, env=env(**extra_env), capture_output=True, text=True,
+                          timeout=300, check=False)
+    assert proc.returncode == 0, proc.stderr
+    return proc.stderr
+
+
+def interrupted_at(out: Path, tmp_path: Path, stage: str, sig: signal.Signals) -> tuple[int, str]:
+    """Start a run, wait until ``stage`` has started (the hook's marker file), send ``sig``; (returncode, stderr)."""
+    marker = tmp_path / f"stopped-at-{stage}"
+    errfile = tmp_path / f"stderr-{stage}.txt"
+    with open(errfile, "w") as err:
+        proc = subprocess.Popen(command(out), cwd=ROOT, stderr=err, stdout=subprocess.DEVNULL,
+                                env=env(DKL2PRISM_TEST_STOP_AT=stage, DKL2PRISM_TEST_STOP_FILE=str(marker)))
+        try:
+            deadline = time.monotonic() + 240
+            while not marker.exists():
+                assert proc.poll() is None, f"run ended before stage {stage}: {errfile.read_text()}"
+                assert time.monotonic() < deadline, f"stage {stage} never started"
+                time.sleep(0.05)
+            proc.send_signal(sig)
+            rc = proc.wait(timeout=120)
+        finally:
+            if proc.poll() is None:
+                proc.kill()
+                proc.wait()
+    return rc, errfile.read_text()
+
+
+def figures(obj: Any) -> Any:
+    """The summary without anything that measures time (those differ between runs by nature)."""
+    if isinstance(obj, dict):
+        return {k: figures(v) for k, v in obj.items() if k not in ("timings_s", "plots")}
+    if isinstance(obj, list):
+        return [figures(v) for v in obj]
+    return obj
+
+
+def assert_same_result(a: Path, b: Path) -> None:
+    for name in OUTPUTS:
+        assert (a / name).read_bytes() == (b / name).read_bytes(), f"{name} differs between {a} and {b}"
+    sa, sb = (json.loads((d / "summary.json").read_text()) for d in (a, b))
+    assert figures(sa) == figures(sb)
+    with np.load(a / "controller.npz") as za, np.load(b / "controller.npz") as zb:
+        assert sorted(za.files) == sorted(zb.files)
+        for k in za.files:
+            assert np.array_equal(za[k], zb[k], equal_nan=za[k].dtype.kind in "fc"), f"controller array {k} differs"
+    RunDir.open(b)  # complete: the manifest was written last
+
+
+def assert_incomplete(out: Path) -> None:
+    assert not (out / "manifest.json").exists()
+    with pytest.raises(RunDirError, match="incomplete run"):
+        RunDir.open(out)
+    assert RunDir.open(out, allow_incomplete=True).stray_temporaries() == []
+
+
+@pytest.fixture(scope="module")
+def baseline(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    out = tmp_path_factory.mktemp("baseline") / "run"
+    run_to_end(out, PYTHONHASHSEED="1")
+    return out
+
+
+# ---------------------------------------------------------------------------------------------------
+# Determinism
+
+
+def test_same_seed_gives_bit_identical_outputs(baseline: Path, tmp_path: Path) -> None:
+    """A second process (other hash seed, other directory) writes the same IMDP files byte for byte."""
+    out = tmp_path / "again"
+    run_to_end(out, PYTHONHASHSEED="2")
+    assert_same_result(baseline, out)
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["cells"] == 64 and summary["seed"] == 0
+
+
+# ---------------------------------------------------------------------------------------------------
+# Interrupted runs resume
+
+
+def test_sigint_mid_stage_exits_130_and_resumes_to_the_same_result(baseline: Path, tmp_path: Path) -> None:
+    out = tmp_path / "run"
+    rc, err = interrupted_at(out, tmp_path, "transitions", signal.SIGINT)
+    assert rc == EXIT_INTERRUPTED, err
+    last = err.strip().splitlines()[-1]
+    assert last == "interrupted: finished stages are kept; run the same command again to resume"
+    assert "Traceback" not in err
+    assert_incomplete(out)
+    assert list((out / "stages" / "learn").glob("*.json")) and list((out / "stages" / "posterior").glob("*.json"))
+    assert not (out / "stages" / "imdp").exists()
+
+    log = run_to_end(out)
+    assert "[learn] learning: cached" in log
+    assert "[posterior_bounds]" not in log  # the posterior bounds come from the cache
+    assert "[transitions] transition intervals (4 actions × 64 cells) ..." in log  # the interrupted stage reruns
+    assert_same_result(baseline, out)
+
+
+def test_sigkill_mid_stage_resumes_to_the_same_result(baseline: Path, tmp_path: Path) -> None:
+    out = tmp_path / "run"
+    rc, _ = interrupted_at(out, tmp_path, "synthesis", signal.SIGKILL)
+    assert rc == -signal.SIGKILL
+    assert_incomplete(out)
+
+    log = run_to_end(out)
+    assert "[learn] learning: cached" in log and "[transitions] transition intervals: cached" in log
+    assert "[synthesis] Storm robust synthesis" in log  # killed before it finished: recomputed
+    assert_same_result(baseline, out)
+
+
+def test_sigint_during_training_resumes_to_the_same_result(baseline: Path, tmp_path: Path) -> None:
+    """No hook: the signal lands inside the GP's Adam loop (torch), which must stop cleanly as well."""
+    out = tmp_path / "run"
+    errfile = tmp_path / "stderr.txt"
+    with open(errfile, "w") as err:
+        proc = subprocess.Popen(command(out), cwd=ROOT, stderr=err, stdout=subprocess.DEVNULL, env=env())
+        try:
+            deadline = time.monotonic() + 240
+            while "[learn] training" not in errfile.read_text():
+                assert proc.poll() is None, errfile.read_text()
+                assert time.monotonic() < deadline
+                time.sleep(0.02)
+            time.sleep(0.3)
+            proc.send_signal(signal.SIGINT)
+            rc = proc.wait(timeout=120)
+        finally:
+            if proc.poll() is None:
+                proc.kill()
+                proc.wait()
+    text = errfile.read_text()
+    if rc == 0:  # pragma: no cover - the machine trained faster than 0.3 s: nothing to test this time
+        pytest.skip("training finished before the signal arrived")
+    assert rc == EXIT_INTERRUPTED, text
+    assert "Traceback" not in text and "interrupted: finished stages are kept" in text
+    assert_incomplete(out)
+    assert not list((out / "stages").glob("learn/*.json"))
+    run_to_end(out)
+    assert_same_result(baseline, out)
+
+
+def test_kill_while_rewriting_a_finished_run_leaves_it_recognisably_incomplete(baseline: Path,
+                                                                               tmp_path: Path) -> None:
+    out = tmp_path / "run"
+    shutil.copytree(baseline, out)
+    rc, _ = interrupted_at(out, tmp_path, "export", signal.SIGKILL)
+    assert rc == -signal.SIGKILL
+    assert_incomplete(out)  # the old manifest went first: the directory no longer claims to be complete
+    log = run_to_end(out)
+    for stage in ("learn", "transitions", "synthesis"):
+        assert f"[{stage}] " in log and ": cached" in log
+    assert_same_result(baseline, out)
+
+
+# ---------------------------------------------------------------------------------------------------
+# Changing one setting recomputes only what depends on it (in-process, on a copy of the baseline)
+
+
+def variant(tmp_path: Path, old: str, new: str) -> Path:
+    text = TINY.read_text()
+    assert old in text
+    p = tmp_path / "variant.toml"
+    p.write_text(text.replace(old, new, 1))
+    return p
+
+
+def rerun(capsys: pytest.CaptureFixture[str], baseline: Path, tmp_path: Path, task: Path,
+          monkeypatch: pytest.MonkeyPatch | None = None) -> tuple[Path, str]:
+    """Re-run ``task`` over a copy of the baseline run; returns (run directory, stage log).
+
+    With ``monkeypatch``, the run is stopped by a Ctrl-C (KeyboardInterrupt) just as it reaches a fresh Storm
+    synthesis: the cases that only ask which stages are reused then need not wait for Storm.
+    """
+    out = tmp_path / "run"
+    shutil.copytree(baseline, out)
+    if monkeypatch is not None:
+        from dkl2prism import pipeline
+
+        def ctrl_c(*args: Any, **kwargs: Any) -> Any:
+            print("[synthesis] Storm robust synthesis (stopped by the test)", file=sys.stderr)
+            raise KeyboardInterrupt
+
+        monkeypatch.setattr(pipeline, "synthesize_round", ctrl_c)
+    rc = main(["run", str(task), "--out", str(out), "--no-plots"])
+    _, err = capsys.readouterr()
+    assert rc == (0 if monkeypatch is None else EXIT_INTERRUPTED), err
+    if monkeypatch is not None:
+        assert err.strip().endswith("run the same command again to resume")
+        assert_incomplete(out)
+    return out, err
+
+
+def test_same_task_again_is_all_cached(capsys: pytest.CaptureFixture[str], baseline: Path, tmp_path: Path) -> None:
+    out, log = rerun(capsys, baseline, tmp_path, TINY)
+    assert "[learn] learning: cached" in log and "[transitions] transition intervals: cached" in log
+    assert "[synthesis] product and Storm synthesis: cached" in log
+    assert "[posterior_bounds]" not in log and "training" not in log
+    assert_same_result(baseline, out)
+
+
+def test_changing_precision_reuses_learning_posterior_and_imdp(capsys: pytest.CaptureFixture[str], baseline: Path,
+                                                              tmp_path: Path) -> None:
+    task = variant(tmp_path, "[abstraction]", "[synthesis]\nprecision = 1e-5\n\n[abstraction]")
+    out, log = rerun(capsys, baseline, tmp_path, task)
+    assert "[learn] learning: cached" in log
+    assert "[posterior_bounds]" not in log  # reused (the runner prints no line for a cached posterior)
+    assert "[transitions] transition intervals: cached" in log
+    assert "[synthesis] Storm robust synthesis (precision 1e-05) ..." in log
+    assert (out / "imdp.drn").read_bytes() == (baseline / "imdp.drn").read_bytes()
+
+
+@pytest.mark.xfail(reason="runner.py _abstract_and_solve: a cached posterior stage is loaded silently (no "
+                          "'cached' line) and the CROWN relaxation is recomputed before the cache is consulted",
+                   strict=True)
+def test_cached_posterior_stage_says_cached(capsys: pytest.CaptureFixture[str], baseline: Path,
+                                            tmp_path: Path) -> None:
+    _, log = rerun(capsys, baseline, tmp_path, TINY)
+    assert "[posterior_bounds] posterior mean/variance bounds: cached" in log
+    assert "[relaxation]" not in log
+
+
+def test_changing_the_formula_reuses_the_imdp(capsys: pytest.CaptureFixture[str], baseline: Path,
+                                             tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    task = variant(tmp_path, 'formula = "G(!b) & F(a)"', 'formula = "F(a)"')
+    _, log = rerun(capsys, baseline, tmp_path, task, monkeypatch)
+    assert "[learn] learning: cached" in log and "[transitions] transition intervals: cached" in log
+    assert "[synthesis] Storm robust synthesis" in log
+
+
+def test_changing_truncation_reuses_learning_and_posterior(capsys: pytest.CaptureFixture[str], baseline: Path,
+                                                          tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    task = variant(tmp_path, "grid_step = [0.5, 0.5]", "grid_step = [0.5, 0.5]\ntruncation = 1e-7")
+    _, log = rerun(capsys, baseline, tmp_path, task, monkeypatch)
+    assert "[learn] learning: cached" in log and "[posterior_bounds]" not in log
+    assert "[transitions] transition intervals (4 actions × 64 cells) ..." in log
+    assert "[synthesis] Storm robust synthesis" in log
+
+
+def test_changing_the_grid_reuses_learning_only(capsys: pytest.CaptureFixture[str], baseline: Path,
+                                               tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    task = variant(tmp_path, "grid_step = [0.5, 0.5]", "grid_step = [0.5, 0.25]")
+    _, log = rerun(capsys, baseline, tmp_path, task, monkeypatch)
+    assert "[learn] learning: cached" in log and "partition: 128 cells" in log
+    assert "[posterior_bounds] posterior mean/variance bounds ..." in log
+    assert "[transitions] transition intervals (4 actions × 128 cells) ..." in log
+
+
+def test_changing_the_model_retrains(capsys: pytest.CaptureFixture[str], baseline: Path, tmp_path: Path,
+                                    monkeypatch: pytest.MonkeyPatch) -> None:
+    task = variant(tmp_path, "gp_steps = 30", "gp_steps = 20")
+    _, log = rerun(capsys, baseline, tmp_path, task, monkeypatch)
+    assert "[learn] training gp (4 actions) ..." in log and "learning: cached" not in log
+    assert "[posterior_bounds] posterior mean/variance bounds ..." in log and "intervals: cached" not in log
+
+
+# ---------------------------------------------------------------------------------------------------
+# Stale caches: an input that changes a stage's result must change its key
+
+
+@pytest.mark.xfail(strict=True, reason="runner.py _abstract_and_solve: imdp_key (hence synthesis_key) hashes the "
+                   "partition's bounds but not its labels (partition.label, partition.propositions), so a moved region "
+                   "reuses the IMDP and strategy of the old regions: a wrong answer")
+def test_moving_a_region_relabels_the_imdp(capsys: pytest.CaptureFixture[str], baseline: Path,
+                                           tmp_path: Path) -> None:
+    """Same grid, region 'a' moved: the cached IMDP/strategy (keyed without the labels) must not be reused."""
+    from dkl2prism.config import load_task
+    from dkl2prism.imdp.drn import read_drn
+    from dkl2prism.partition import grid_partition
+
+    task_file = variant(tmp_path, "a = [[[-0.5, 0.5], [-0.5, 0.5]]]", "a = [[[-1.5, -0.5], [-1.5, -0.5]]]")
+    out = tmp_path / "run"
+    shutil.copytree(baseline, out)
+    rc = main(["run", str(task_file), "--out", str(out), "--no-plots"])
+    _, log = capsys.readouterr()
+    assert rc == 0, log
+    task = load_task(task_file)
+    part = grid_partition(task.system.state_space, task.grid_step, task.regions)
+    imdp = read_drn(out / "imdp.drn")
+    want = {p: np.flatnonzero(part.label == part.propositions.index(p)).tolist() for p in part.propositions}
+    got = {p: [int(s) for s in lab if s < part.n_cells] for p, lab in zip(imdp.propositions, imdp.labels)}
+    assert got == want, log
+
+
+@pytest.mark.xfail(strict=True, reason="runner.py run_task: learn_key hashes task.system.name but not the system's "
+                   "noise_var (used by calibration), state space or actions; a [system] table takes its name from the "
+                   "task file, so editing its noise_var reuses a model calibrated for the old noise")
+def test_changing_noise_variance_retrains(capsys: pytest.CaptureFixture[str], tmp_path: Path,
+                                          monkeypatch: pytest.MonkeyPatch) -> None:
+    """Calibration uses the noise variance: a task given by numbers with another noise_var must retrain."""
+    from dkl2prism import pipeline
+
+    def ctrl_c(*args: Any, **kwargs: Any) -> Any:
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(pipeline, "synthesize_round", ctrl_c)
+    shutil.copy(FIXTURES / "tiny_data.csv", tmp_path)
+    first = tmp_path / "task.toml"
+    shutil.copy(FIXTURES / "tiny_data.toml", first)
+    out = tmp_path / "run"
+    assert main(["run", str(first), "--out", str(out), "--no-plots"]) == EXIT_INTERRUPTED
+    capsys.readouterr()
+    first.write_text(first.read_text().replace("noise_var = [1e-4, 1e-4]", "noise_var = [4e-4, 4e-4]"))
+    assert main(["run", str(first), "--out", str(out), "--no-plots"]) == EXIT_INTERRUPTED
+    _, log = capsys.readouterr()
+    assert "[learn] training gp" in log and "learning: cached" not in log
+
+
+@pytest.mark.xfail(strict=True, reason="runner.py run_task: the learn stage cache is a key file in stages/learn/ but "
+                   "the model itself lives in the single directory model/, which every retraining overwrites; "
+                   "after run A, run B (other model settings), run A again, 'learning: cached' loads B's model "
+                   "under A's key (save the model under stages/learn/<key>/ or check the key in model/)")
+def test_switching_back_to_earlier_model_settings_loads_the_right_model(
+    capsys: pytest.CaptureFixture[str], baseline: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    from dkl2prism import pipeline
+
+    def ctrl_c(*args: Any, **kwargs: Any) -> Any:
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(pipeline, "synthesize_round", ctrl_c)
+    other_model = variant(tmp_path, "gp_steps = 30", "gp_steps = 20")
+    finer = tmp_path / "finer.toml"  # the baseline's model settings, on a finer grid (new posterior bounds)
+    finer.write_text(TINY.read_text().replace("grid_step = [0.5, 0.5]", "grid_step = [0.5, 0.25]"))
+    reused, fresh = tmp_path / "reused", tmp_path / "fresh"
+    shutil.copytree(baseline, reused)
+    for task, out in ((other_model, reused), (finer, reused), (finer, fresh)):
+        assert main(["run", str(task), "--out", str(out), "--no-plots"]) == EXIT_INTERRUPTED
+    capsys.readouterr()
+    for stage in ("learn", "posterior"):
+        keys = {p.name for p in (fresh / "stages" / stage).glob("*.npz")}
+        assert keys <= {p.name for p in (reused / "stages" / stage).glob("*.npz")}
+    (key,) = [p.name for p in (fresh / "stages" / "posterior").glob("*.npz")]
+    with np.load(reused / "stages" / "posterior" / key) as a, np.load(fresh / "stages" / "posterior" / key) as b:
+        for name in b.files:
+            assert np.array_equal(a[name], b[name]), f"posterior bounds {name} come from another model"
