@@ -112,12 +112,20 @@ def main(argv: list[str] | None = None) -> int:
             warnings.filterwarnings("ignore", category=DeprecationWarning)
             warnings.filterwarnings("default", category=DeprecationWarning, module=r"dkl2prism")
             _route_warnings(rep)
-            return _main_guarded(args, rep, log)
+            rc = _main_guarded(args, rep, log)
     finally:
         warnings.showwarning = old_showwarning
         _close_log(log)
         if log_stream is not None:
             log_stream.close()
+    if rc == EXIT_INTERRUPTED and argv is None:
+        # Run as the program: leave now. CPython 3.11 remembers a KeyboardInterrupt that passed through
+        # C-level evaluation (torch) even when we caught it, and would then end the process by SIGINT
+        # (status -2) instead of 130. Everything worth keeping is flushed and atomically written already.
+        sys.stdout.flush()
+        sys.stderr.flush()
+        os._exit(rc)
+    return rc
 
 
 def _main_guarded(args: argparse.Namespace, rep: CliReporter, log: logging.Logger) -> int:

@@ -111,7 +111,9 @@ def run_task(task: Task, out: Path, rep: Reporter | None = None, plots: bool = T
 
     partition = grid_partition(task.system.state_space, task.grid_step, task.regions)
     rep.info(f"  partition: {partition.n_cells} cells, grid {partition.grid_shape.tolist()}")
-    round0 = _abstract_and_solve(task, rd, rep, model, partition, dfa, learn_key, index=0, parent=None)
+    export = _Export(out, rep)
+    round0 = _abstract_and_solve(task, rd, rep, model, partition, dfa, learn_key, index=0, parent=None,
+                                 export=export if task.refine.rounds == 0 else None)
     rounds = [round0]
 
     # -- refinement -----------------------------------------------------------------------------
@@ -122,17 +124,16 @@ def run_task(task: Task, out: Path, rep: Reporter | None = None, plots: bool = T
             prev = rounds[-1]
             with rep.stage("refine", f"refinement {k}/{task.refine.rounds}: choosing {task.refine.count} cells"):
                 plan = refine_partition(prev, task.refine.count)
-            r = _abstract_and_solve(task, rd, rep, model, plan.partition, dfa, learn_key, index=k, parent=(prev, plan))
+            r = _abstract_and_solve(task, rd, rep, model, plan.partition, dfa, learn_key, index=k,
+                                    parent=(prev, plan), export=export if k == task.refine.rounds else None)
             rounds.append(r)
 
     last = rounds[-1]
     # -- outputs --------------------------------------------------------------------------------
     with rep.stage("export", "writing IMDP (DRN, PRISM), strategy and summary"):
-        from dkl2prism.imdp.drn import write_drn
-        from dkl2prism.imdp.prism import write_prism
-
-        write_drn(last.imdp, out / "imdp.drn")
-        write_prism(last.imdp, out / "imdp")
+        if export.imdp is not last.imdp:  # refinement stopped early: nothing was started for this round
+            export.start(last.imdp, background=False)
+        export.join()
         last.tables.save(out / "controller.npz")
     summary = pl.summary_header(task, model)
     summary.update({k: v for k, v in round0.summary.items()})
@@ -151,8 +152,48 @@ def run_task(task: Task, out: Path, rep: Reporter | None = None, plots: bool = T
     return Run(out, summary, last.tables)
 
 
+class _Export:
+    """Writes the IMDP files (DRN, PRISM) of the final round.
+
+    Formatting ~10⁷ floats as text is Python-bound, and Storm's value iteration is single-threaded, so
+    on a multi-core machine the files are written by a forked child process while Storm runs."""
+
+    def __init__(self, out: Path, rep: Reporter) -> None:
+        self.out, self.rep = out, rep
+        self.imdp: Any = None
+        self.proc: Any = None
+
+    def _write(self) -> None:
+        from dkl2prism.imdp.drn import write_drn
+        from dkl2prism.imdp.prism import write_prism
+
+        write_drn(self.imdp, self.out / "imdp.drn")
+        write_prism(self.imdp, self.out / "imdp")
+
+    def start(self, imdp: Any, background: bool = True) -> None:
+        import multiprocessing as mp
+        import os
+
+        self.imdp = imdp
+        if background and (os.cpu_count() or 1) > 1 and "fork" in mp.get_all_start_methods():
+            self.proc = mp.get_context("fork").Process(target=self._write, name="dkl2prism-export")
+            self.proc.start()
+        else:
+            self._write()
+
+    def join(self) -> None:
+        if self.proc is None:
+            return
+        self.proc.join()
+        if self.proc.exitcode != 0:  # the child's error is on stderr; write again here to raise it
+            self.rep.warn("background export failed; writing the IMDP files again in the main process")
+            self.proc = None
+            self._write()
+
+
 def _abstract_and_solve(task: Task, rd: Any, rep: Reporter, model: Any, partition: Partition, dfa: Any,
-                        learn_key: str, index: int, parent: tuple[Any, Any] | None) -> pl.Round:
+                        learn_key: str, index: int, parent: tuple[Any, Any] | None,
+                        export: _Export | None = None) -> pl.Round:
     timings: dict[str, float] = {}
     tag = "" if index == 0 else f" (round {index})"
     part_key = _hash(learn_key, partition.lower, partition.upper)
@@ -197,6 +238,8 @@ def _abstract_and_solve(task: Task, rd: Any, rep: Reporter, model: Any, partitio
                                     "cells)", lambda: pl.abstract(task, partition, cb, rep))
         rd.save_stage("imdp", imdp_key, *_imdp_to_arrays(imdp))
     rep.debug(f"IMDP: {imdp.n_states} states, {imdp.n_rows} rows, {imdp.n_transitions} transitions")
+    if export is not None:
+        export.start(imdp)
     synth_key = _hash("synthesis", imdp_key, task.formula, dataclasses.asdict(task.synthesis))
     before = dict(rep.timings)
     if rd.has_stage("synthesis", synth_key):
