@@ -278,3 +278,22 @@ def test_range_reduce_matches_brute_force() -> None:
     got = _range_reduce(values, i0, i1, np.maximum)
     want = np.array([values[a : b + 1].max() for a, b in zip(i0, i1)])
     np.testing.assert_array_equal(got, want)
+
+
+@pytest.mark.parametrize("kind", ["gp", "s-dkl"])
+def test_calibration_floor_is_in_the_bounds(kind: str) -> None:
+    """The additive calibration floor (DimPosterior.var_floor) shifts both variance bounds: sampled
+    variances of the calibrated model stay inside, and the bounds move by exactly the floor."""
+    import dataclasses
+
+    ap = make_action(kind, seed=11)
+    floored = ActionPosterior(ap.network, tuple(dataclasses.replace(dp, var_floor=3e-4 * (dp.dim + 1))
+                                                for dp in ap.dims))
+    lo, hi = boxes(12, 100)
+    pb = action_posterior_bounds(floored, lo, hi)
+    pb0 = action_posterior_bounds(ap, lo, hi)
+    assert count_outside(floored, lo, hi, pb, S=300, seed=13) == (0, 0, 0, 0)
+    floors = np.array([3e-4, 6e-4, 9e-4])
+    np.testing.assert_allclose(pb.var_lo, np.maximum(pb0.var_lo + floors, 0), rtol=1e-12, atol=1e-12)
+    np.testing.assert_allclose(pb.var_hi, pb0.var_hi + floors, rtol=1e-9, atol=1e-12)
+    assert np.all(pb.var_lo >= floors * (1 - 1e-12))

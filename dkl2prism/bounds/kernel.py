@@ -560,8 +560,10 @@ def _dim_bounds(
         mean_lo = mean_lo + relax.out_lo[:, j]
         mean_hi = mean_hi + relax.out_hi[:, j]
     vs = float(dp.var_scale)
-    var_lo = vs * var_lo
-    var_hi = vs * var_hi
+    # var(x) = var_scale * (GP variance) + var_floor (posterior.py): a positive scale and a constant
+    # shift keep the order, so the bounds map end to end.
+    var_lo = vs * var_lo + float(dp.var_floor)
+    var_hi = vs * var_hi + float(dp.var_floor)
     # outward rounding of the final arithmetic (a relative hair, then one ulp)
     pad_m = 4.0 * _EPS * (np.abs(mean_lo) + np.abs(mean_hi))
     mean_lo = np.nextafter(mean_lo - pad_m, -np.inf)
