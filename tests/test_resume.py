@@ -157,6 +157,7 @@ def test_sigkill_mid_stage_resumes_to_the_same_result(baseline: Path, tmp_path: 
     assert_same_result(baseline, out)
 
 
+@pytest.mark.slow
 def test_sigint_during_training_resumes_to_the_same_result(baseline: Path, tmp_path: Path) -> None:
     """No hook: the signal lands inside the GP's Adam loop (torch), which must stop cleanly as well."""
     out = tmp_path / "run"
@@ -188,6 +189,7 @@ def test_sigint_during_training_resumes_to_the_same_result(baseline: Path, tmp_p
     assert_same_result(baseline, out)
 
 
+@pytest.mark.slow
 def test_kill_while_rewriting_a_finished_run_leaves_it_recognisably_incomplete(baseline: Path,
                                                                                tmp_path: Path) -> None:
     out = tmp_path / "run"
@@ -239,7 +241,7 @@ def rerun(capsys: pytest.CaptureFixture[str], baseline: Path, tmp_path: Path, ta
     return out, err
 
 
-@pytest.mark.xfail(strict=False, reason="runner.py _Export (uncommitted, 09:07): the IMDP files are written by a "
+@pytest.mark.xfail(strict=False, reason="runner.py _Export (commit f9522a0): the IMDP files are written by a "
                    "forked child started before Storm; when synthesis raises (Ctrl-C delivered to the parent only, "
                    "a ToolError, a bug) run_task does not terminate/join the child, which goes on writing "
                    "imdp.drn/.tra (and .tmp-* files) after the CLI has exited. Fix: try/finally in run_task that "
