@@ -90,11 +90,15 @@ def run_task(task: Task, out: Path, rep: Reporter | None = None, plots: bool = T
 
     # -- data + learning ------------------------------------------------------------------------
     raw = task.raw
-    learn_key = _hash("learn", task.system.name, raw.get("data", {}), dataclasses.asdict(task.model),
+    X = task.system.state_space
+    learn_key = _hash("learn", task.system.name, raw.get("system"), X.lower, X.upper, task.system.noise_var,
+                      list(task.system.action_names), raw.get("data", {}), dataclasses.asdict(task.model),
                       task.seed, _file_digest(task.data_path()))
     model_dir = out / "model"
+    key_file = out / "model.key"  # which learn key the model in model/ was trained under
     model = None
-    if (model_dir / "manifest.json").is_file() and rd.has_stage("learn", learn_key):
+    if ((model_dir / "manifest.json").is_file() and key_file.is_file() and key_file.read_text() == learn_key
+            and rd.has_stage("learn", learn_key)):
         from dkl2prism.learning import load_model
 
         with rep.stage("learn", "learning", cached=True):
@@ -105,35 +109,35 @@ def run_task(task: Task, out: Path, rep: Reporter | None = None, plots: bool = T
         rep.debug(f"{len(data.x)} samples ({data.source})")
         with rep.stage("learn", f"training {task.model.kind} ({len(task.system.action_names)} actions)"):
             model = pl.learn(task, data, rep)
+        from dkl2prism.io.atomic import atomic_write_text
+
+        if key_file.exists():
+            key_file.unlink()  # model/ is about to change: never leave a key naming another model
         model.save(model_dir)
+        atomic_write_text(key_file, learn_key)
         rd.save_stage("learn", learn_key, {}, {"train_s": getattr(model, "train_s", None)})
     _calibration_warning(task, model, rep)
 
     partition = grid_partition(task.system.state_space, task.grid_step, task.regions)
     rep.info(f"  partition: {partition.n_cells} cells, grid {partition.grid_shape.tolist()}")
     export = _Export(out, rep)
-    round0 = _abstract_and_solve(task, rd, rep, model, partition, dfa, learn_key, index=0, parent=None,
-                                 export=export if task.refine.rounds == 0 else None)
-    rounds = [round0]
-
-    # -- refinement -----------------------------------------------------------------------------
-    if task.refine.rounds > 0:
-        from dkl2prism.refine import refine_partition
-
-        for k in range(1, task.refine.rounds + 1):
-            prev = rounds[-1]
-            with rep.stage("refine", f"refinement {k}/{task.refine.rounds}: choosing {task.refine.count} cells"):
-                plan = refine_partition(prev, task.refine.count)
-            r = _abstract_and_solve(task, rd, rep, model, plan.partition, dfa, learn_key, index=k,
-                                    parent=(prev, plan), export=export if k == task.refine.rounds else None)
-            rounds.append(r)
+    try:
+        rounds = _all_rounds(task, rd, rep, model, partition, dfa, learn_key, export)
+        round0 = rounds[0]
+    except BaseException:
+        export.stop()  # an interrupted run must not go on writing files after we exit
+        raise
 
     last = rounds[-1]
     # -- outputs --------------------------------------------------------------------------------
     with rep.stage("export", "writing IMDP (DRN, PRISM), strategy and summary"):
-        if export.imdp is not last.imdp:  # refinement stopped early: nothing was started for this round
-            export.start(last.imdp, background=False)
-        export.join()
+        try:
+            if export.imdp is not last.imdp:  # refinement stopped early: nothing was started for this round
+                export.start(last.imdp, background=False)
+            export.join()
+        except BaseException:
+            export.stop()
+            raise
         last.tables.save(out / "controller.npz")
     summary = pl.summary_header(task, model)
     summary.update({k: v for k, v in round0.summary.items()})
@@ -150,6 +154,28 @@ def run_task(task: Task, out: Path, rep: Reporter | None = None, plots: bool = T
     pl.write_json(out / "summary.json", summary)
     rd.write_manifest(["summary.json", "controller.npz", "imdp.drn", "imdp.tra", "imdp.sta", "imdp.lab"])
     return Run(out, summary, last.tables)
+
+
+def _all_rounds(task: Task, rd: Any, rep: Reporter, model: Any, partition: Partition, dfa: Any, learn_key: str,
+                export: Any) -> list[pl.Round]:
+    """The initial abstraction and synthesis, then each refinement round."""
+    round0 = _abstract_and_solve(task, rd, rep, model, partition, dfa, learn_key, index=0, parent=None,
+                                 export=export if task.refine.rounds == 0 else None)
+    rounds = [round0]
+    if task.refine.rounds > 0:
+        from dkl2prism.refine import refine_partition
+
+        for k in range(1, task.refine.rounds + 1):
+            prev = rounds[-1]
+            with rep.stage("refine", f"refinement {k}/{task.refine.rounds}: choosing {task.refine.count} cells"):
+                plan = refine_partition(prev, task.refine.count, threshold=task.synthesis.threshold)
+            if plan.n_new == 0:
+                rep.info("  no undecided cell left to refine: stopping refinement early")
+                break
+            r = _abstract_and_solve(task, rd, rep, model, plan.partition, dfa, learn_key, index=k,
+                                    parent=(prev, plan), export=export if k == task.refine.rounds else None)
+            rounds.append(r)
+    return rounds
 
 
 class _Export:
@@ -181,6 +207,16 @@ class _Export:
         else:
             self._write()
 
+    def stop(self) -> None:
+        if self.proc is not None and self.proc.is_alive():
+            self.proc.terminate()  # its atomic writes leave at most a temporary file, removed below
+            self.proc.join(5)
+        self.proc = None
+        from dkl2prism.io.atomic import TMP_PREFIX
+
+        for tmp in self.out.glob(f"{TMP_PREFIX}*"):
+            tmp.unlink(missing_ok=True)
+
     def join(self) -> None:
         if self.proc is None:
             return
@@ -196,7 +232,7 @@ def _abstract_and_solve(task: Task, rd: Any, rep: Reporter, model: Any, partitio
                         export: _Export | None = None) -> pl.Round:
     timings: dict[str, float] = {}
     tag = "" if index == 0 else f" (round {index})"
-    part_key = _hash(learn_key, partition.lower, partition.upper)
+    part_key = _hash(learn_key, partition.lower, partition.upper, partition.label, list(partition.propositions))
 
     def timed(name: str, what: str, fn):  # noqa: ANN001, ANN202
         t0 = time.perf_counter()
@@ -208,12 +244,23 @@ def _abstract_and_solve(task: Task, rd: Any, rep: Reporter, model: Any, partitio
     # relaxation + posterior bounds: computed for new cells only in a refinement round
     if parent is None:
         relax_key = _hash("relax", part_key)
-        relaxations = timed("relaxation", f"CROWN relaxation of {len(model.actions)} networks over "
-                                          f"{partition.n_cells} cells", lambda: pl.relax(model, partition))
+        if all(ap.network is None for ap in model.actions):  # the plain GP: no network to relax
+            relaxations = None
+            timings["relaxation"] = 0.0
+        elif rd.has_stage("relaxation", relax_key):
+            with rep.stage("relaxation", "CROWN relaxation", cached=True):
+                arrays, meta = rd.load_stage("relaxation", relax_key)
+                relaxations = _relaxations_from_arrays(arrays, meta)
+            timings["relaxation"] = 0.0
+        else:
+            relaxations = timed("relaxation", f"CROWN relaxation of {len(model.actions)} networks over "
+                                              f"{partition.n_cells} cells", lambda: pl.relax(model, partition))
+            rd.save_stage("relaxation", relax_key, *_relaxations_to_arrays(relaxations))
         cb_key = _hash("posterior", relax_key)
         if rd.has_stage("posterior", cb_key):
-            arrays, _ = rd.load_stage("posterior", cb_key)
-            cb = pl.CellBounds(**arrays)
+            with rep.stage("posterior_bounds", "posterior mean/variance bounds", cached=True):
+                arrays, _ = rd.load_stage("posterior", cb_key)
+                cb = pl.CellBounds(**arrays)
             timings["posterior_bounds"] = 0.0
         else:
             cb = timed("posterior_bounds", "posterior mean/variance bounds", lambda: pl.bound_posteriors(
@@ -264,6 +311,24 @@ def _abstract_and_solve(task: Task, rd: Any, rep: Reporter, model: Any, partitio
     return pl.Round(index, partition, cb, relaxations, imdp, tables, summary)
 
 
+RELAXATION_FIELDS = ("lower", "upper", "A_lo", "b_lo", "A_hi", "b_hi", "out_lo", "out_hi")
+
+
+def _relaxations_to_arrays(relaxations: tuple[Any, ...] | None) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
+    if relaxations is None:
+        return {}, {"n": 0}
+    arrays = {f"{a}_{f}": getattr(r, f) for a, r in enumerate(relaxations) for f in RELAXATION_FIELDS}
+    return arrays, {"n": len(relaxations)}
+
+
+def _relaxations_from_arrays(arrays: dict[str, np.ndarray], meta: dict[str, Any]) -> tuple[Any, ...] | None:
+    from dkl2prism.bounds import LinearRelaxation
+
+    if int(meta["n"]) == 0:
+        return None
+    return tuple(LinearRelaxation(**{f: arrays[f"{a}_{f}"] for f in RELAXATION_FIELDS}) for a in range(int(meta["n"])))
+
+
 def _imdp_to_arrays(imdp: Any) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
     arrays = {name: getattr(imdp, name) for name in ("row_group", "row_action", "row_ptr", "col", "lo", "hi")}
     for i, lab in enumerate(imdp.labels):
@@ -295,7 +360,7 @@ def _calibration_warning(task: Task, model: Any, rep: Reporter) -> None:
         rep.warn("!" * 78)
         rep.warn(f"the learned model is NOT calibrated: held-out 2-sigma coverage below "
                  f"{task.model.coverage_required}. Its guarantees rest on over-confident uncertainty.")
-        rep.warn(f"calibration: {getattr(model, 'calibration_summary', lambda: {})()}")
+        rep.warn(str(getattr(model, "calibration_summary", lambda: "")()).removeprefix("WARNING: "))
         rep.warn("!" * 78)
 
 

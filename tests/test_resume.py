@@ -140,7 +140,7 @@ def test_sigint_mid_stage_exits_130_and_resumes_to_the_same_result(baseline: Pat
 
     log = run_to_end(out)
     assert "[learn] learning: cached" in log
-    assert "[posterior_bounds]" not in log  # the posterior bounds come from the cache
+    assert "[posterior_bounds] posterior mean/variance bounds: cached" in log  # from the cache
     assert "[transitions] transition intervals (4 actions × 64 cells) ..." in log  # the interrupted stage reruns
     assert_same_result(baseline, out)
 
@@ -241,11 +241,6 @@ def rerun(capsys: pytest.CaptureFixture[str], baseline: Path, tmp_path: Path, ta
     return out, err
 
 
-@pytest.mark.xfail(strict=False, reason="runner.py _Export (commit f9522a0): the IMDP files are written by a "
-                   "forked child started before Storm; when synthesis raises (Ctrl-C delivered to the parent only, "
-                   "a ToolError, a bug) run_task does not terminate/join the child, which goes on writing "
-                   "imdp.drn/.tra (and .tmp-* files) after the CLI has exited. Fix: try/finally in run_task that "
-                   "joins (or terminates and joins) export.proc before the exception propagates")
 def test_nothing_is_written_after_an_interrupted_run_exits(capsys: pytest.CaptureFixture[str], tmp_path: Path,
                                                            monkeypatch: pytest.MonkeyPatch) -> None:
     from dkl2prism import pipeline
@@ -267,7 +262,7 @@ def test_same_task_again_is_all_cached(capsys: pytest.CaptureFixture[str], basel
     out, log = rerun(capsys, baseline, tmp_path, TINY)
     assert "[learn] learning: cached" in log and "[transitions] transition intervals: cached" in log
     assert "[synthesis] product and Storm synthesis: cached" in log
-    assert "[posterior_bounds]" not in log and "training" not in log
+    assert "[posterior_bounds] posterior mean/variance bounds: cached" in log and "training" not in log
     assert_same_result(baseline, out)
 
 
@@ -276,15 +271,12 @@ def test_changing_precision_reuses_learning_posterior_and_imdp(capsys: pytest.Ca
     task = variant(tmp_path, "[abstraction]", "[synthesis]\nprecision = 1e-5\n\n[abstraction]")
     out, log = rerun(capsys, baseline, tmp_path, task)
     assert "[learn] learning: cached" in log
-    assert "[posterior_bounds]" not in log  # reused (the runner prints no line for a cached posterior)
+    assert "[posterior_bounds] posterior mean/variance bounds: cached" in log  # reused
     assert "[transitions] transition intervals: cached" in log
     assert "[synthesis] Storm robust synthesis (precision 1e-05) ..." in log
     assert (out / "imdp.drn").read_bytes() == (baseline / "imdp.drn").read_bytes()
 
 
-@pytest.mark.xfail(reason="runner.py _abstract_and_solve: a cached posterior stage is loaded silently (no "
-                          "'cached' line) and the CROWN relaxation is recomputed before the cache is consulted",
-                   strict=True)
 def test_cached_posterior_stage_says_cached(capsys: pytest.CaptureFixture[str], baseline: Path,
                                             tmp_path: Path) -> None:
     _, log = rerun(capsys, baseline, tmp_path, TINY)
@@ -304,7 +296,7 @@ def test_changing_truncation_reuses_learning_and_posterior(capsys: pytest.Captur
                                                           tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
     task = variant(tmp_path, "grid_step = [0.5, 0.5]", "grid_step = [0.5, 0.5]\ntruncation = 1e-7")
     _, log = rerun(capsys, baseline, tmp_path, task, monkeypatch)
-    assert "[learn] learning: cached" in log and "[posterior_bounds]" not in log
+    assert "[learn] learning: cached" in log and "[posterior_bounds] posterior mean/variance bounds: cached" in log
     assert "[transitions] transition intervals (4 actions × 64 cells) ..." in log
     assert "[synthesis] Storm robust synthesis" in log
 
@@ -330,9 +322,6 @@ def test_changing_the_model_retrains(capsys: pytest.CaptureFixture[str], baselin
 # Stale caches: an input that changes a stage's result must change its key
 
 
-@pytest.mark.xfail(strict=True, reason="runner.py _abstract_and_solve: imdp_key (hence synthesis_key) hashes the "
-                   "partition's bounds but not its labels (partition.label, partition.propositions), so a moved region "
-                   "reuses the IMDP and strategy of the old regions: a wrong answer")
 def test_moving_a_region_relabels_the_imdp(capsys: pytest.CaptureFixture[str], baseline: Path,
                                            tmp_path: Path) -> None:
     """Same grid, region 'a' moved: the cached IMDP/strategy (keyed without the labels) must not be reused."""
@@ -354,9 +343,6 @@ def test_moving_a_region_relabels_the_imdp(capsys: pytest.CaptureFixture[str], b
     assert got == want, log
 
 
-@pytest.mark.xfail(strict=True, reason="runner.py run_task: learn_key hashes task.system.name but not the system's "
-                   "noise_var (used by calibration), state space or actions; a [system] table takes its name from the "
-                   "task file, so editing its noise_var reuses a model calibrated for the old noise")
 def test_changing_noise_variance_retrains(capsys: pytest.CaptureFixture[str], tmp_path: Path,
                                           monkeypatch: pytest.MonkeyPatch) -> None:
     """Calibration uses the noise variance: a task given by numbers with another noise_var must retrain."""
@@ -378,10 +364,6 @@ def test_changing_noise_variance_retrains(capsys: pytest.CaptureFixture[str], tm
     assert "[learn] training gp" in log and "learning: cached" not in log
 
 
-@pytest.mark.xfail(strict=True, reason="runner.py run_task: the learn stage cache is a key file in stages/learn/ but "
-                   "the model itself lives in the single directory model/, which every retraining overwrites; "
-                   "after run A, run B (other model settings), run A again, 'learning: cached' loads B's model "
-                   "under A's key (save the model under stages/learn/<key>/ or check the key in model/)")
 def test_switching_back_to_earlier_model_settings_loads_the_right_model(
     capsys: pytest.CaptureFixture[str], baseline: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:

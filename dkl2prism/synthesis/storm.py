@@ -292,6 +292,12 @@ def _environment(precision: float) -> Any:
     # robust value iteration is the only method for interval models; naming it avoids Storm's fallback warning
     min_max.method = stormpy.developer.MinMaxMethod.VALUE_ITERATION
     min_max.precision = stormpy.Rational(float(precision))
+    # An absolute stopping test. The relative one never stops in time on states whose value is a tiny
+    # positive number creeping up (every lower bound is > 0, down to 2.2e-308): each iteration adds a
+    # near-constant δ, so the relative change falls like 1/k and a 66-state model took 10⁶ iterations
+    # (31.7 s against 0.004 s, values equal to 7e-41). Stopping early only under-approximates, which
+    # keeps p̌ and 1 − P(F fail) sound (module docstring).
+    min_max.relative_termination_criterion = False
     return env
 
 
