@@ -130,8 +130,8 @@ def _plot_validation(run_dir: Path, lo: np.ndarray, hi: np.ndarray, emp: np.ndar
     fig, ax = plt.subplots(figsize=(8, 4))
     xs = np.arange(len(order))
     ax.fill_between(xs, lo[order], hi[order], color="#90caf9", alpha=0.6, step="mid", label="[p̌, p̂]")
-    ax.errorbar(xs, emp[order], yerr=[np.maximum(emp[order] - wl[order], 0), np.maximum(wh[order] - emp[order], 0)], fmt="o", ms=3,
-                color="black", label="empirical (99 % Wilson)")
+    yerr = [np.maximum(emp[order] - wl[order], 0), np.maximum(wh[order] - emp[order], 0)]
+    ax.errorbar(xs, emp[order], yerr=yerr, fmt="o", ms=3, color="black", label="empirical (99 % Wilson)")
     ax.set_xlabel("sampled cell (sorted by p̌)")
     ax.set_ylabel("P(φ)")
     ax.legend(fontsize=8)
