@@ -28,7 +28,7 @@ EXPERIMENTS = {
     "sys2d-s-dkl": ("sys2d_phi2", "s-dkl", 2, 200),
     "dubins-gp": ("dubins_phi1", "gp", 2, 10_000),
     "dubins-f-dkl": ("dubins_phi1", "f-dkl", 2, 10_000),
-    "dubins-s-dkl": ("dubins_phi1", "s-dkl", 2, 10_000),
+    "dubins-s-dkl": ("dubins_phi1", "s-dkl", 2, 9_200),
     "sys5d-s-dkl": ("sys5d_phi1", "s-dkl", 2, 10_000),
 }
 
