@@ -350,6 +350,8 @@ def _load_system_entry(entry: Any, path: Path) -> System:
         candidates = [Path(entry)] if entry.endswith(".py") else []
         candidates += [
             path.parent / entry,
+            path.parent / f"{entry}.py",
+            path.parent / Path(entry).name,  # a run directory keeps a copy of its system file
             path.parent.parent / "models" / f"{entry}.py",
             Path("models") / f"{entry}.py",
         ]

@@ -86,6 +86,10 @@ def run_task(task: Task, out: Path, rep: Reporter | None = None, plots: bool = T
     dfa = pl.make_dfa(task)  # cheap, and fails early on a bad formula
     rd = RunDir.create(out, Path(task.source).read_text() if task.source else "", {"task": task.name})
     rd.record_environment()
+    if task.system.source:  # keep the system definition with the run, so that it can be validated later
+        from dkl2prism.io.atomic import atomic_write_text
+
+        atomic_write_text(out / Path(task.system.source).name, Path(task.system.source).read_text())
     rep.info(f"dkl2prism: task '{task.name}' ({task.system.name}, {task.model.kind}, formula {task.formula}) → {out}")
 
     # -- data + learning ------------------------------------------------------------------------

@@ -140,6 +140,9 @@ class Controller:
         """Vectorised ``act`` for many runs: returns (actions, new DFA states)."""
         t = self.tables
         cells = t.partition.locate(x)
-        new = t.dfa_delta[np.asarray(dfa_states), t.cell_letter[cells]]
+        s = np.asarray(dfa_states)
+        # Prefix semantics: once accepted (or rejected) a run is decided and the DFA stays put.
+        decided = t.dfa_accepting[s] | t.dfa_rejecting[s]
+        new = np.where(decided, s, t.dfa_delta[s, t.cell_letter[cells]])
         actions = t.strategy[cells, new]
         return actions, new

@@ -63,13 +63,11 @@ def simulate_controller(system: Any, ctrl: Any, x0: np.ndarray, horizon: int, rn
 
 
 def validate_run(run_dir: Path, cells: int, runs: int, horizon: int, seed: int, rep: Any) -> dict[str, Any]:
-    from dkl2prism.config import load_task
     from dkl2prism.pipeline import write_json
     from dkl2prism.runner import load_run
 
     run = load_run(run_dir)
-    spec_file = Path(run.summary.get("spec_file", ""))
-    task = load_task(spec_file if spec_file.is_file() else run_dir / "task.toml")
+    task = run.task()  # the task the run was made with (task.toml and the system file kept in the run)
     if not task.system.has_simulator:
         raise Dkl2PrismError("validation needs a simulator (a benchmark system with known dynamics); this run was "
                              "built from a data file, so there is nothing to simulate")
@@ -82,11 +80,13 @@ def validate_run(run_dir: Path, cells: int, runs: int, horizon: int, seed: int, 
     live = ~(tables.dfa_accepting[tables.initial_dfa_state(np.arange(P.n_cells))]
              | tables.dfa_rejecting[tables.initial_dfa_state(np.arange(P.n_cells))])
     chosen = []
-    groups = [g for g in ("yes", "no", "maybe") if np.any((cls == g) & live)]
-    for i, g in enumerate(groups):
-        pool = np.flatnonzero((cls == g) & live)
-        k = cells // len(groups) + (1 if i < cells % len(groups) else 0)
-        chosen.append(rng.choice(pool, size=min(k, pool.size), replace=False))
+    pools = [np.flatnonzero((cls == g) & live) for g in ("yes", "no", "maybe")]
+    pools = sorted((p for p in pools if p.size), key=lambda p: p.size)
+    remaining = cells
+    for i, pool in enumerate(pools):  # smallest stratum first; what it cannot take goes to the others
+        k = min(pool.size, remaining // (len(pools) - i))
+        chosen.append(rng.choice(pool, size=k, replace=False))
+        remaining -= k
     sel = np.concatenate(chosen) if chosen else np.zeros(0, np.int64)
     ctrl = run.controller()
     x0 = rng.uniform(np.repeat(P.lower[sel], runs, 0), np.repeat(P.upper[sel], runs, 0))

@@ -304,8 +304,6 @@ def test_point_location_on_the_grid(run: Any) -> None:
     assert np.array_equal(P.locate(x), np.ravel_multi_index(tuple(k.T), tuple(P.grid_shape)))
 
 
-@pytest.mark.xfail(strict=True, reason="bug: Controller.act_batch advances the DFA out of an accepting state "
-                   "(strategy.py act_batch); under the prefix semantics the run has already succeeded")
 def test_an_accepted_run_stays_accepted(run: Any) -> None:
     """dfa.py: 'a run succeeds once it visits an accepting state', and the product merges accepted pairs
     into the success sink (p̌ = p̂ = 1). For G(!b) & F(a) the accepting DFA state is not absorbing (b
@@ -435,8 +433,6 @@ def test_validate_run_writes_a_consistent_report(validation: dict[str, Any], tin
     assert (tiny_run / "validation.png").is_file()
 
 
-@pytest.mark.xfail(strict=True, reason="bug: validate_run does not give the cells a small stratum cannot supply "
-                   "to the other strata (validate.py, stratified sampling loop): 12 asked, 8 sampled")
 def test_validate_samples_the_requested_number_of_cells(validation: dict[str, Any], run: Any) -> None:
     t = run.tables
     s0 = t.initial_dfa_state(np.arange(t.partition.n_cells))
@@ -445,8 +441,6 @@ def test_validate_samples_the_requested_number_of_cells(validation: dict[str, An
     assert validation["cells"] == 12
 
 
-@pytest.mark.xfail(strict=True, reason="bug: validate_run loads the task from summary['spec_file'] (the user's "
-                   "file, possibly edited since) before the run's own task.toml (validate.py, load_task line)")
 def test_validate_uses_the_task_the_run_was_made_with(tmp_path: Path) -> None:
     from dkl2prism.validate import validate_run
 

@@ -62,6 +62,7 @@ class System:
     noise_var: np.ndarray  # (n,) variances, not standard deviations
     dynamics: Dynamics | None = field(default=None, compare=False)
     default_grid_step: tuple[float, ...] | None = None
+    source: str = field(default="", compare=False)  # the system file it was loaded from, if any
 
     def __post_init__(self) -> None:
         nv = np.asarray(self.noise_var, dtype=np.float64).reshape(-1)
@@ -128,4 +129,6 @@ def load_system(path: str | Path) -> System:
     system = make()
     if not isinstance(system, System):
         raise ConfigError(f"make_system() in {p} returned {type(system).__name__}, not a System")
-    return system
+    import dataclasses
+
+    return dataclasses.replace(system, source=str(p.resolve()))
