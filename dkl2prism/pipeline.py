@@ -150,14 +150,19 @@ def synthesize_round(
     p_lo, p_hi = p_lo.copy(), p_hi.copy()
     p_lo[:, acc], p_hi[:, acc] = 1.0, 1.0
     p_lo[:, rej], p_hi[:, rej] = 0.0, 0.0
-    letters = cell_letters(partition, dfa)
-    tables = StrategyTables(
+    strategy = np.where(np.isnan(p_lo), NO_ACTION, strategy).astype(np.int64)
+    return strategy_tables(task, partition, dfa, strategy, p_lo, p_hi), int(product.n_states)
+
+
+def strategy_tables(task: Task, partition: Partition, dfa: Any, strategy: np.ndarray, p_lo: np.ndarray,
+                    p_hi: np.ndarray) -> StrategyTables:
+    """What the controller needs: the partition, the DFA and the per-(cell, DFA state) strategy and bounds."""
+    return StrategyTables(
         partition=partition, action_names=task.system.action_names, dfa_delta=np.asarray(dfa.delta),
         dfa_initial=int(dfa.initial), dfa_accepting=np.asarray(dfa.accepting, dtype=bool),
-        dfa_rejecting=np.asarray(dfa.rejecting, dtype=bool), cell_letter=letters,
-        strategy=np.where(np.isnan(p_lo), NO_ACTION, strategy).astype(np.int64), p_lo=p_lo, p_hi=p_hi,
+        dfa_rejecting=np.asarray(dfa.rejecting, dtype=bool), cell_letter=cell_letters(partition, dfa),
+        strategy=strategy, p_lo=p_lo, p_hi=p_hi,
     )
-    return tables, int(product.n_states)
 
 
 def cell_letters(partition: Partition, dfa: Any) -> np.ndarray:

@@ -296,12 +296,7 @@ def _abstract_and_solve(task: Task, rd: Any, rep: Reporter, model: Any, partitio
     if rd.has_stage("synthesis", synth_key):
         with rep.stage("synthesis", "product and Storm synthesis" + tag, cached=True):
             arrays, meta = rd.load_stage("synthesis", synth_key)
-        tables = StrategyTables(
-            partition=partition, action_names=task.system.action_names, dfa_delta=np.asarray(dfa.delta),
-            dfa_initial=int(dfa.initial), dfa_accepting=np.asarray(dfa.accepting, dtype=bool),
-            dfa_rejecting=np.asarray(dfa.rejecting, dtype=bool), cell_letter=pl.cell_letters(partition, dfa),
-            strategy=arrays["strategy"], p_lo=arrays["p_lo"], p_hi=arrays["p_hi"],
-        )
+        tables = pl.strategy_tables(task, partition, dfa, arrays["strategy"], arrays["p_lo"], arrays["p_hi"])
         n_product = int(meta["product_states"])
     else:
         tables, n_product = pl.synthesize_round(task, partition, imdp, dfa, rep)
