@@ -45,8 +45,33 @@ class Reporter:
         self.info(f"[{name}] done in {dt:.2f} s")
 
     def progress(self, name: str):  # noqa: ANN201 - returns a callback
+        """A callback for a stage's progress messages. A message with a count "k/N" moves a tqdm bar
+        (on a terminal, unless quiet); every message is printed with --verbose."""
+        import re
+
+        bar: dict[str, object] = {}
+        count = re.compile(r"(\d+)/(\d+)")
+
         def cb(msg: str) -> None:
             self.debug(f"{name}: {msg}")
+            m = count.search(msg)
+            if m is None or self.quiet or self.verbose:
+                return
+            k, total = int(m.group(1)), int(m.group(2))
+            from tqdm import tqdm
+
+            b = bar.get("bar")
+            if b is None or getattr(b, "total", None) != total:
+                if b is not None:
+                    b.close()  # type: ignore[attr-defined]
+                b = tqdm(total=total, desc=f"  {name}", file=self.stream, disable=None, leave=False,
+                         unit=" " + msg[: m.start()].strip().split(" ")[-1] if m.start() else " it")
+                bar["bar"] = b
+            b.n = k  # type: ignore[attr-defined]
+            b.refresh()  # type: ignore[attr-defined]
+            if k >= total:
+                b.close()  # type: ignore[attr-defined]
+                bar.pop("bar", None)
 
         return cb
 
