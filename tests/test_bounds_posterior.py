@@ -297,3 +297,41 @@ def test_calibration_floor_is_in_the_bounds(kind: str) -> None:
     np.testing.assert_allclose(pb.var_lo, np.maximum(pb0.var_lo + floors, 0), rtol=1e-12, atol=1e-12)
     np.testing.assert_allclose(pb.var_hi, pb0.var_hi + floors, rtol=1e-9, atol=1e-12)
     assert np.all(pb.var_lo >= floors * (1 - 1e-12))
+
+
+@pytest.mark.parametrize("kind", ["gp", "f-dkl"])
+def test_fast_sub_box_bounds_match_dense_reference_and_are_sound(kind: str) -> None:
+    """The (S, m)-per-coordinate sub-box bounds (the default path) equal the (S, m, p) reference form up to
+    rounding far inside the margins, and contain the standardised mean and variance at 1.2e5 sampled
+    points of random sub-boxes (both with and without the attained-value evaluation)."""
+    from dkl2prism.bounds.kernel import _bound_subboxes, _bound_subboxes_dense, _mean_at, _prepare
+
+    ap = make_action(kind, seed=21, m=200)
+    rng = np.random.default_rng(22)
+    for dp in ap.dims:
+        pre = _prepare(dp)
+        zt = pre.z_train
+        S = 800
+        c = rng.uniform(zt.min(0), zt.max(0), (S, 3))
+        h = rng.uniform(0.0, 0.3, (S, 3)) * (zt.max(0) - zt.min(0)) / 4
+        h[:80] = 0.0
+        ref = _bound_subboxes_dense(pre, c, h)
+        fast = _bound_subboxes(pre, c, h)
+        no_seen = _bound_subboxes(pre, c, h, want_seen=False)
+        tol = 0.01 * pre.mean_margin_base
+        for f in ("mean_lo", "mean_hi", "mean_seen_lo", "mean_seen_hi"):
+            np.testing.assert_allclose(getattr(fast, f), getattr(ref, f), rtol=0, atol=tol)
+        for f in ("var_lo", "var_hi", "var_seen"):
+            np.testing.assert_allclose(getattr(fast, f), getattr(ref, f), rtol=0, atol=0.01 * pre.var_margin)
+        for f in ("mean_lo", "mean_hi", "var_lo", "var_hi"):
+            np.testing.assert_array_equal(getattr(no_seen, f), getattr(fast, f))
+        P = 50
+        z = c[:, None, :] + h[:, None, :] * rng.uniform(-1.0, 1.0, (S, P, 3))
+        z[:, 0], z[:, 1] = c - h, c + h
+        zf = z.reshape(-1, 3)
+        mu = _mean_at(pre, zf).reshape(S, P)
+        v = dp.kernel(zf) @ pre.linv.T
+        var = (pre.s2 - np.sum(v * v, axis=1)).reshape(S, P)
+        assert np.all(mu >= fast.mean_lo[:, None]) and np.all(mu <= fast.mean_hi[:, None])
+        assert np.all(var >= fast.var_lo[:, None]) and np.all(var <= fast.var_hi[:, None])
+        assert np.all(fast.mean_seen_lo >= fast.mean_lo) and np.all(fast.mean_seen_hi <= fast.mean_hi)

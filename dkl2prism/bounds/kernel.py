@@ -38,6 +38,12 @@ the box exceeds a tolerance, its sub-boxes are halved along their widest side. A
 if every one of its four bounds is beaten (with margin) by a value attained in the same box, which cannot
 remove the sub-box holding a true extreme; the box's bound is the extreme over ALL remaining sub-boxes.
 All arithmetic is float64 and every result is widened by a margin that covers rounding (see _Prepared).
+
+Implementation: _bound_subboxes works on one (S, m) array per input coordinate (no (S, m, p) temporaries),
+shares the chord/tangent lines of the upper and lower quadratic bounds, gets L^{-1} k(Z, c) and the p
+columns of L^{-1} dk(Z, c)/dc from one triangular BLAS product (trmm), and skips the attained-value
+evaluations in the last branch-and-bound round, where nothing is steered by them. _bound_subboxes_dense is
+the (S, m, p) reference form (the tests check that both agree to rounding) and serves interval_cholesky.
 """
 
 from __future__ import annotations
@@ -47,6 +53,7 @@ from typing import Any
 
 import numpy as np
 from scipy.linalg import solve_triangular
+from scipy.linalg.blas import dtrmm
 
 from dkl2prism.bounds.crown import LinearRelaxation, relax_network
 from dkl2prism.errors import DataError
@@ -108,6 +115,7 @@ class _Prepared:
     gamma: float
     s2: float
     linv: np.ndarray  # (m, m) L^{-1}
+    linv_f: np.ndarray  # the same, Fortran order (for BLAS trmm, which reads only its lower triangle)
     linv_abs: np.ndarray  # |L^{-1}|
     rkhs_norm: float  # upper bound of |mu|_H
     alpha_l1: float
@@ -152,6 +160,7 @@ def _prepare(dp: DimPosterior) -> _Prepared:
         gamma=gamma,
         s2=s2,
         linv=linv,
+        linv_f=np.asfortranarray(linv),
         linv_abs=np.abs(linv),
         rkhs_norm=rkhs,
         alpha_l1=a_l1,
@@ -240,10 +249,12 @@ class _SubBounds:
     var_seen: np.ndarray
 
 
-def _bound_subboxes(
+def _bound_subboxes_dense(
     pre: _Prepared, c: np.ndarray, h: np.ndarray, interval_cholesky: bool = False
 ) -> _SubBounds:
-    """Sound bounds (standardised units, margins included) over the boxes [c - h, c + h] (S, p)."""
+    """Sound bounds (standardised units, margins included) over the boxes [c - h, c + h] (S, p), written
+    on (S, m, p) arrays. The reference form of the maths; _bound_subboxes computes the same bounds faster
+    and this one is used only for the interval-Cholesky option (and in the tests, as the reference)."""
     s2 = pre.s2
     y, tmin, tmax, t0 = _box_terms(pre, c, h)
     emin, emax = np.exp(-tmin), np.exp(-tmax)
@@ -335,12 +346,196 @@ def _bound_subboxes(
     )
 
 
-def _bound_in_slices(pre: _Prepared, c: np.ndarray, h: np.ndarray, bnb: BranchAndBound) -> _SubBounds:
-    """_bound_subboxes on slices of at most ``bnb.chunk_boxes`` sub-boxes (bounds the (S, m, p) temporaries)."""
+def _upper_lines(
+    alpha: np.ndarray, tmin: np.ndarray, emin: np.ndarray, sc: np.ndarray, t0: np.ndarray, e0: np.ndarray
+) -> tuple[tuple[np.ndarray, np.ndarray], tuple[np.ndarray, np.ndarray]]:
+    """Coefficients (beta, const), each (S, m), of the upper lines of sum_i alpha_i exp(-t_i) and of
+    sum_i -alpha_i exp(-t_i): the chord for a positive coefficient, the tangent at t0 for a negative one
+    (see _mean_upper_quadratic). With a = |alpha_i|, chord: beta = a sc, const = a (emin - sc tmin);
+    tangent: beta = a e0, const = -a e0 (1 + t0) (a zero coefficient gives 0 either way)."""
+    mag = np.abs(alpha)[None, :]
+    chord_b = mag * sc
+    chord_c = mag * (emin - sc * tmin)
+    tan_b = mag * e0
+    tan_c = -tan_b * (1.0 + t0)
+    pos, neg = (alpha > 0)[None, :], (alpha < 0)[None, :]
+    upper = (np.where(pos, chord_b, tan_b), np.where(pos, chord_c, tan_c))
+    lower = (np.where(neg, chord_b, tan_b), np.where(neg, chord_c, tan_c))
+    return upper, lower
+
+
+def _separable_max(
+    pre: _Prepared,
+    beta: np.ndarray,
+    const: np.ndarray,
+    ys: list[np.ndarray],
+    t0: np.ndarray,
+    h: np.ndarray,
+) -> tuple[np.ndarray, np.ndarray]:
+    """max over w in [-h, h] of sum_i (const_i + beta_i t_i(w)), t_i(w) = gamma |y_i - w|^2, and the
+    maximiser (the same maths as _mean_upper_quadratic; ys holds y's coordinates as (S, m) arrays and
+    t0 = gamma sum_d y_d^2)."""
+    g = pre.gamma
+    B = np.sum(beta, axis=1)
+    v = np.stack([np.einsum("sm,sm->s", beta, yd) for yd in ys], axis=1)  # (S, p)
+    # gamma sum_i beta_i |y_i|^2 = sum_i beta_i t0_i
+    base = np.sum(const, axis=1) + np.einsum("sm,sm->s", beta, t0)
+    q_plus = g * (B[:, None] * h * h - 2.0 * v * h)
+    q_minus = g * (B[:, None] * h * h + 2.0 * v * h)
+    concave = B < 0
+    safe_B = np.where(concave, B, -1.0)
+    w_star = np.clip(v / safe_B[:, None], -h, h)
+    q_star = np.where(concave[:, None], g * (B[:, None] * w_star * w_star - 2.0 * v * w_star), -np.inf)
+    q = np.stack([q_minus, q_plus, q_star])
+    pick = np.argmax(q, axis=0)
+    w = np.where(pick == 0, -h, np.where(pick == 1, h, w_star))
+    return base + np.max(q, axis=0).sum(axis=1), w
+
+
+def _mean_at_fast(pre: _Prepared, z: np.ndarray) -> np.ndarray:
+    """mu at the points z (S, p) with |z - z_i|^2 = |z|^2 + |z_i|^2 - 2 z.z_i (one BLAS product).
+
+    Only for attained values (steering and pruning): the expansion's rounding error in t_i is below
+    ~8 eps gamma (|z|^2 + |z_i|^2), so the error in mu is below 8 eps s2 |alpha|_1 gamma (|z|^2 + max|z_i|^2),
+    far inside the margin 2 * (mean_margin_base + 2 mean_margin_per_z2 |z|^2) that pruning allows them."""
+    zt = pre.z_train
+    t = z @ (-2.0 * zt.T)
+    t += np.sum(z * z, axis=1)[:, None]
+    t += np.sum(zt * zt, axis=1)[None, :]
+    t *= -pre.gamma
+    np.exp(t, out=t)
+    return pre.s2 * (t @ pre.alpha)
+
+
+def _bound_subboxes(
+    pre: _Prepared, c: np.ndarray, h: np.ndarray, interval_cholesky: bool = False, want_seen: bool = True
+) -> _SubBounds:
+    """Sound bounds (standardised units, margins included) over the boxes [c - h, c + h] (S, p).
+
+    The same enclosures, in the same order of operations per term, as _bound_subboxes_dense, but every
+    per-training-point quantity is an (S, m) array per coordinate (no (S, m, p) temporaries and no
+    reductions over a length-p trailing axis), the two quadratic bounds share their lines, and the
+    Jacobian products go through one BLAS product. With want_seen False the attained mean values are only
+    those at the centres (the caller does not steer on them)."""
+    s2, g = pre.s2, pre.gamma
+    S_, p_ = c.shape
+    m_ = pre.z_train.shape[0]
+    ys = [pre.z_train[None, :, d] - c[:, d : d + 1] for d in range(p_)]  # y_d = z_{i,d} - c_d (S, m)
+    tmin = np.zeros((S_, m_))
+    tmax = np.zeros((S_, m_))
+    t0 = np.zeros((S_, m_))
+    for d, yd in enumerate(ys):
+        ay = np.abs(yd)
+        hd = h[:, d : d + 1]
+        near = np.maximum(ay - hd, 0.0)
+        tmin += near * near
+        far = ay + hd
+        tmax += far * far
+        t0 += yd * yd
+    tmin *= g
+    tmax *= g
+    t0 *= g
+    emin, emax = np.exp(-tmin), np.exp(-tmax)
+    e0 = np.exp(-t0)
+    a = pre.alpha[None, :]
+    ap, an = np.maximum(a, 0.0), np.minimum(a, 0.0)
+    hi_int = s2 * np.sum(ap * emin + an * emax, axis=1)
+    lo_int = s2 * np.sum(ap * emax + an * emin, axis=1)
+    dt = tmax - tmin
+    small = dt < 1e-12
+    safe_dt = np.where(small, 1.0, dt)
+    sc = emin * np.where(small, -1.0 + 0.5 * dt, np.expm1(-dt) / safe_dt)
+    (b_hi, c_hi), (b_lo, c_lo) = _upper_lines(pre.alpha, tmin, emin, sc, t0, e0)
+    del sc, dt, safe_dt, small, tmin, tmax, emin, emax
+    hi1, w_hi = _separable_max(pre, b_hi, c_hi, ys, t0, h)
+    nlo1, w_lo = _separable_max(pre, b_lo, c_lo, ys, t0, h)
+    del b_hi, c_hi, b_lo, c_lo
+    hi_lin = s2 * hi1
+    lo_lin = -s2 * nlo1
+    mu_c = s2 * (e0 @ pre.alpha)
+    r2 = np.sum(h * h, axis=1)
+    dk = np.sqrt(2.0 * s2 * -np.expm1(-g * r2)) * (1.0 + 1e-12)
+    hi_rk = mu_c + pre.rkhs_norm * dk
+    lo_rk = mu_c - pre.rkhs_norm * dk
+    ae0 = a * e0
+    grad = 2.0 * g * s2 * np.stack([np.einsum("sm,sm->s", ae0, yd) for yd in ys], axis=1)
+    taylor = pre.rkhs_norm * np.sqrt(2.0 * s2 * _taylor_f(g * r2))
+    lin = np.sum(np.abs(grad) * h, axis=1)
+    hi_rk = np.minimum(hi_rk, mu_c + lin + taylor)
+    lo_rk = np.maximum(lo_rk, mu_c - lin - taylor)
+    zmax2 = np.sum((np.abs(c) + h) ** 2, axis=1)
+    mm = pre.mean_margin_base + pre.mean_margin_per_z2 * zmax2 * 2.0
+    mean_hi = np.minimum(np.minimum(hi_int, hi_lin), hi_rk) + mm
+    mean_lo = np.maximum(np.maximum(lo_int, lo_lin), lo_rk) - mm
+    # variance: one BLAS product for L^{-1} k(Z, c) and the p columns of L^{-1} dk(Z, c)/dc
+    k_and_J = np.empty((p_ + 1, S_, m_))
+    k_and_J[0] = s2 * e0
+    for d, yd in enumerate(ys):
+        np.multiply(yd, (2.0 * g * s2) * e0, out=k_and_J[d + 1])
+    # rows @ L^{-1}^T as the triangular product L^{-1} @ rows^T (BLAS trmm: the same sums of products as
+    # the dense product over the nonzero lower triangle, at half the work; rows^T is a Fortran view).
+    rows = k_and_J.reshape((p_ + 1) * S_, m_)
+    prod = dtrmm(1.0, pre.linv_f, rows.T, lower=1, overwrite_b=1).T.reshape(p_ + 1, S_, m_)
+    v_c = prod[0]
+    VJ = prod[1:]  # (p, S, m)
+    var_c = s2 - np.einsum("sm,sm->s", v_c, v_c)
+    vm = pre.var_margin
+    sd_hi = np.sqrt(np.maximum(var_c + vm, 0.0))
+    sd_lo = np.sqrt(np.maximum(var_c - vm, 0.0))
+    var_hi_lip = (sd_hi + dk) ** 2
+    var_lo_lip = np.maximum(sd_lo - dk, 0.0) ** 2
+    if interval_cholesky:
+        raise AssertionError("interval_cholesky goes through _bound_subboxes_dense")
+    gvec = -np.stack([np.einsum("sm,sm->s", v_c, VJ[d]) for d in range(p_)], axis=1)
+    H = np.empty((S_, p_, p_))
+    for d in range(p_):
+        for e in range(d, p_):
+            H[:, d, e] = -np.einsum("sm,sm->s", VJ[d], VJ[e])
+            H[:, e, d] = H[:, d, e]
+    H[:, np.arange(p_), np.arange(p_)] += 2.0 * g * s2
+    quad_hi = np.einsum("sp,spq,sq->s", h, np.abs(H), h)
+    lin_v = 2.0 * np.sum(np.abs(gvec) * h, axis=1)
+    qm = 4.0 * vm * (1.0 + 2.0 * g * np.sum(h, axis=1) ** 2)
+    sqrt_e = np.sqrt(2.0 * s2 * _taylor_f(g * r2))
+    q_hi = np.sqrt(np.maximum(var_c + lin_v + quad_hi + qm, 0.0))
+    q_lo = np.sqrt(np.maximum(var_c - lin_v - qm, 0.0))
+    var_hi_tay = (q_hi + sqrt_e) ** 2
+    var_lo_tay = np.maximum(q_lo - sqrt_e, 0.0) ** 2
+    var_hi_lip = np.minimum(var_hi_lip, var_hi_tay)
+    var_lo_lip = np.maximum(var_lo_lip, var_lo_tay)
+    var_hi = np.minimum(var_hi_lip, s2 + vm) + vm
+    var_lo = np.maximum(var_lo_lip, 0.0)
+    var_lo = np.maximum(var_lo - vm, 0.0)
+    if want_seen:
+        mu_pts = _mean_at_fast(pre, np.concatenate([c + w_hi, c + w_lo]))
+        mu_hi_pt, mu_lo_pt = mu_pts[:S_], mu_pts[S_:]
+    else:
+        mu_hi_pt = mu_lo_pt = mu_c
+    return _SubBounds(
+        mean_lo=mean_lo,
+        mean_hi=mean_hi,
+        var_lo=var_lo,
+        var_hi=var_hi,
+        mean_seen_lo=np.minimum(np.minimum(mu_c, mu_lo_pt), mu_hi_pt),
+        mean_seen_hi=np.maximum(np.maximum(mu_c, mu_lo_pt), mu_hi_pt),
+        var_seen=np.clip(var_c, 0.0, s2),
+    )
+
+
+def _bound_in_slices(
+    pre: _Prepared, c: np.ndarray, h: np.ndarray, bnb: BranchAndBound, want_seen: bool = True
+) -> _SubBounds:
+    """_bound_subboxes on slices of at most ``bnb.chunk_boxes`` sub-boxes (bounds the temporaries)."""
     size, ic = bnb.chunk_boxes, bnb.interval_cholesky
+
+    def bound(cs: np.ndarray, hs: np.ndarray) -> _SubBounds:
+        if ic:
+            return _bound_subboxes_dense(pre, cs, hs, True)
+        return _bound_subboxes(pre, cs, hs, False, want_seen)
+
     if c.shape[0] <= size:
-        return _bound_subboxes(pre, c, h, ic)
-    parts = [_bound_subboxes(pre, c[s : s + size], h[s : s + size], ic) for s in range(0, c.shape[0], size)]
+        return bound(c, h)
+    parts = [bound(c[s : s + size], h[s : s + size]) for s in range(0, c.shape[0], size)]
     return _SubBounds(
         *(np.concatenate([getattr(p, f) for p in parts]) for f in _SubBounds.__dataclass_fields__)
     )
@@ -363,7 +558,7 @@ def _bounds_1d_grid(
     edges[-1] = max(b, edges[-1])
     c = (0.5 * (edges[:-1] + edges[1:]))[:, None]
     h = (0.5 * (edges[1:] - edges[:-1]))[:, None]
-    sb = _bound_in_slices(pre, c, h, bnb)
+    sb = _bound_in_slices(pre, c, h, bnb, want_seen=False)
     # covering index range [i0, i1]: edges[i0] <= zlo and edges[i1 + 1] >= zhi (fixed up after rounding)
     i0 = np.clip(np.floor((zlo - a) / step).astype(np.int64), 0, G - 1)
     i1 = np.clip(np.floor((zhi - a) / step).astype(np.int64), 0, G - 1)
@@ -446,7 +641,8 @@ def _bnb_chunk(
     h = 0.5 * (zhi - zlo)
     m_scale = np.sqrt(pre.s2)
     for rnd in range(bnb.max_rounds + 1):
-        sb = _bound_in_slices(pre, c, h, bnb)
+        # the attained values of the last round steer nothing, so they are not evaluated there
+        sb = _bound_in_slices(pre, c, h, bnb, want_seen=rnd < bnb.max_rounds)
         active = np.zeros(n_box, dtype=bool)
         active[owner] = True
         r_m_hi, r_m_lo = frz_m_hi.copy(), frz_m_lo.copy()
