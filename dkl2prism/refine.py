@@ -43,6 +43,7 @@ region-respecting.
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass
 from typing import Any
 
@@ -191,10 +192,14 @@ def bounds_for_refined(model: Any, prev: Any, plan: RefinementPlan) -> tuple[Any
     P = plan.partition
     kept = np.arange(plan.n_kept)
     new = np.arange(plan.n_kept, P.n_cells)
-    par_new = plan.parent[new]
+    # The parent's linear bounds restricted to every cell of the refined partition (kept cells are their
+    # own parents), computed once; the new cells' part feeds the posterior bounds.
+    relaxations = None
     relax_new = None
     if prev.relaxations is not None:
-        relax_new = tuple(r.on_boxes(par_new, P.lower[new], P.upper[new]) for r in prev.relaxations)
+        relaxations = tuple(r.on_boxes(plan.parent, P.lower, P.upper) for r in prev.relaxations)
+        relax_new = tuple(dataclasses.replace(r, **{f.name: getattr(r, f.name)[new] for f in dataclasses.fields(r)})
+                          for r in relaxations)
     parts = []
     for a, ap in enumerate(model.actions):
         r = None if relax_new is None else relax_new[a]
@@ -205,10 +210,4 @@ def bounds_for_refined(model: Any, prev: Any, plan: RefinementPlan) -> tuple[Any
     )
     kept_cb = prev.cell_bounds.take(plan.parent[kept])
     cb = CellBounds.concat([kept_cb, new_cb])
-    relaxations = None
-    if prev.relaxations is not None:
-        assert relax_new is not None
-        relaxations = tuple(
-            r.on_boxes(plan.parent, P.lower, P.upper) for r in prev.relaxations
-        )
     return relaxations, cb
