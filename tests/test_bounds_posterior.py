@@ -335,3 +335,53 @@ def test_fast_sub_box_bounds_match_dense_reference_and_are_sound(kind: str) -> N
         assert np.all(mu >= fast.mean_lo[:, None]) and np.all(mu <= fast.mean_hi[:, None])
         assert np.all(var >= fast.var_lo[:, None]) and np.all(var <= fast.var_hi[:, None])
         assert np.all(fast.mean_seen_lo >= fast.mean_lo) and np.all(fast.mean_seen_hi <= fast.mean_hi)
+
+
+@pytest.mark.parametrize("kind", ["gp", "f-dkl"])
+def test_reduced_enclosures_are_sound_and_contain_the_full_bounds(kind: str) -> None:
+    """Branch and bound leaves out the term-by-term mean enclosures and the variance on some halves. Each
+    reduced form still contains the mean at 4e4 sampled points, is never tighter than the full form (it is
+    an intersection of fewer enclosures), and the full form reports which enclosure won as the reference."""
+    from dkl2prism.bounds.kernel import _bound_subboxes, _bound_subboxes_dense, _mean_at, _prepare
+
+    ap = make_action(kind, seed=31, m=150)
+    rng = np.random.default_rng(32)
+    for dp in ap.dims:
+        pre = _prepare(dp)
+        zt = pre.z_train
+        S, P = 400, 100
+        c = rng.uniform(zt.min(0), zt.max(0), (S, 3))
+        h = rng.uniform(0.0, 0.4, (S, 3)) * (zt.max(0) - zt.min(0)) / 4
+        full = _bound_subboxes(pre, c, h)
+        ref = _bound_subboxes_dense(pre, c, h)
+        np.testing.assert_array_equal(full.termwise_won, ref.termwise_won)
+        rkhs_only = _bound_subboxes(pre, c, h, termwise=False, variance=False)
+        assert np.all(rkhs_only.mean_hi >= full.mean_hi) and np.all(rkhs_only.mean_lo <= full.mean_lo)
+        assert not rkhs_only.termwise_won.any()
+        assert np.all(np.isnan(rkhs_only.var_lo) & np.isnan(rkhs_only.var_hi) & np.isnan(rkhs_only.var_seen))
+        # where the term-by-term enclosures did not win, leaving them out changes nothing
+        lost = ~full.termwise_won
+        np.testing.assert_array_equal(rkhs_only.mean_hi[lost], full.mean_hi[lost])
+        z = c[:, None, :] + h[:, None, :] * rng.uniform(-1.0, 1.0, (S, P, 3))
+        z[:, 0], z[:, 1] = c - h, c + h
+        mu = _mean_at(pre, z.reshape(-1, 3)).reshape(S, P)
+        assert np.all(mu >= rkhs_only.mean_lo[:, None]) and np.all(mu <= rkhs_only.mean_hi[:, None])
+        assert np.all(rkhs_only.mean_seen_lo >= rkhs_only.mean_lo)
+        assert np.all(rkhs_only.mean_seen_hi <= rkhs_only.mean_hi)
+
+
+def test_threads_and_slice_sizes_do_not_change_the_bounds() -> None:
+    ap = make_action("f-dkl", seed=41)
+    lo, hi = boxes(42, 300)
+    one = action_posterior_bounds(ap, lo, hi, bnb=BranchAndBound(threads=1))
+    two = action_posterior_bounds(ap, lo, hi, bnb=BranchAndBound(threads=2))
+    small = action_posterior_bounds(
+        ap, lo, hi, bnb=BranchAndBound(threads=2, chunk_boxes=7, slice_subboxes=5, var_slice_subboxes=11)
+    )
+    for f in ("mean_lo", "mean_hi", "var_lo", "var_hi"):
+        np.testing.assert_array_equal(getattr(one, f), getattr(two, f))
+        np.testing.assert_allclose(getattr(one, f), getattr(small, f), rtol=0, atol=1e-9)  # BLAS blocking
+    with pytest.raises(DataError, match="threads"):
+        BranchAndBound(threads=-1)
+    with pytest.raises(DataError, match="slice"):
+        BranchAndBound(var_slice_subboxes=0)

@@ -44,16 +44,25 @@ shares the chord/tangent lines of the upper and lower quadratic bounds, gets L^{
 columns of L^{-1} dk(Z, c)/dc from one triangular BLAS product (trmm), and skips the attained-value
 evaluations in the last branch-and-bound round, where nothing is steered by them. _bound_subboxes_dense is
 the (S, m, p) reference form (the tests check that both agree to rounding) and serves interval_cholesky.
+Speed (measured on the Dubins benchmark grid, m = 400, see BENCHMARKS.md): the element-wise work runs on
+slices of 128 sub-boxes, whose temporaries stay in cache, and the trmm on slices of 512; BLAS is held to
+one thread (its own threads spin between the small products) and chunks of boxes run on a thread pool;
+in branch and bound the halves of a sub-box recompute only the enclosures that can still tighten them
+(see _bnb_chunk). Together 3-3.6x less CPU time than computing every enclosure on 2048-row slices, with
+the same bounds on that benchmark.
 """
 
 from __future__ import annotations
 
+import os
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
 from scipy.linalg import solve_triangular
 from scipy.linalg.blas import dtrmm
+from threadpoolctl import threadpool_limits
 
 from dkl2prism.bounds.crown import LinearRelaxation, relax_network
 from dkl2prism.errors import DataError
@@ -64,15 +73,27 @@ _EPS = float(np.finfo(np.float64).eps)
 
 @dataclass(frozen=True)
 class BranchAndBound:
-    """How hard to tighten: split while a gap exceeds rel_tol * (attained range) + abs_tol * scale,
-    where scale is sqrt(s2) for the mean and s2 for the variance (standardised units), for at most
-    max_rounds halvings, with at most max_subboxes sub-boxes alive per chunk."""
+    """How hard to tighten: split while a gap exceeds rel_tol * (attained range) + abs_tol * sqrt(s2) for the
+    mean, or rel_tol * (attained range) + var_abs_tol * s2 for the variance (standardised units), for at
+    most max_rounds halvings, with at most max_subboxes sub-boxes alive per chunk of chunk_boxes boxes."""
 
     max_rounds: int = 2
     rel_tol: float = 0.05
     abs_tol: float = 1e-3
+    # the variance's absolute tolerance (times s2); its own, as the posterior variance is often far
+    # below s2 (near the data it is of the order of the noise)
+    var_abs_tol: float = 1e-4
     max_subboxes: int = 200_000
-    chunk_boxes: int = 2048
+    chunk_boxes: int = 512
+    # Sub-boxes bounded per vectorised call: (slice, m) temporaries of ~128 x 400 doubles stay in the CPU's
+    # L2 cache; 2048-row slices spill to memory and run at half the speed (measured, m = 400).
+    slice_subboxes: int = 128
+    # The variance's triangular product runs at twice the speed on 512 sub-boxes at a time (BLAS blocks),
+    # so it is computed on its own, larger slices.
+    var_slice_subboxes: int = 512
+    # Chunks of boxes are bounded on this many threads (numpy releases the GIL inside its loops);
+    # 0: one per available core.
+    threads: int = 0
     # Also intersect with interval arithmetic through L^{-1} (two more m x m products per sub-box). In the
     # measurements the Taylor/Lipschitz variance bounds were tighter nearly everywhere, so it is off by default.
     interval_cholesky: bool = False
@@ -81,8 +102,13 @@ class BranchAndBound:
     grid_per_lengthscale: int = 256
 
     def __post_init__(self) -> None:
-        if self.max_rounds < 0 or self.max_subboxes < 1 or self.chunk_boxes < 1:
-            raise DataError("BranchAndBound: max_rounds must be >= 0, max_subboxes and chunk_boxes >= 1")
+        sizes = (self.max_subboxes, self.chunk_boxes, self.slice_subboxes, self.var_slice_subboxes)
+        if self.max_rounds < 0 or min(sizes) < 1:
+            raise DataError(
+                "BranchAndBound: max_rounds must be >= 0; max_subboxes, chunk_boxes and the slice sizes >= 1"
+            )
+        if self.threads < 0:
+            raise DataError("BranchAndBound: threads must be >= 0 (0: one per available core)")
         if not (self.rel_tol >= 0 and self.abs_tol >= 0):
             raise DataError("BranchAndBound: rel_tol and abs_tol must be >= 0")
 
@@ -247,6 +273,8 @@ class _SubBounds:
     mean_seen_lo: np.ndarray
     mean_seen_hi: np.ndarray
     var_seen: np.ndarray
+    # where a term-by-term mean enclosure was the tightest on either side (steers _bnb_chunk)
+    termwise_won: np.ndarray
 
 
 def _bound_subboxes_dense(
@@ -343,6 +371,7 @@ def _bound_subboxes_dense(
         mean_seen_lo=np.minimum(np.minimum(mu_c, mu_lo_pt), mu_hi_pt),
         mean_seen_hi=np.maximum(np.maximum(mu_c, mu_lo_pt), mu_hi_pt),
         var_seen=np.clip(var_c, 0.0, s2),
+        termwise_won=(np.minimum(hi_int, hi_lin) < hi_rk) | (np.maximum(lo_int, lo_lin) > lo_rk),
     )
 
 
@@ -408,7 +437,13 @@ def _mean_at_fast(pre: _Prepared, z: np.ndarray) -> np.ndarray:
 
 
 def _bound_subboxes(
-    pre: _Prepared, c: np.ndarray, h: np.ndarray, interval_cholesky: bool = False, want_seen: bool = True
+    pre: _Prepared,
+    c: np.ndarray,
+    h: np.ndarray,
+    interval_cholesky: bool = False,
+    want_seen: bool = True,
+    termwise: bool = True,
+    variance: bool = True,
 ) -> _SubBounds:
     """Sound bounds (standardised units, margins included) over the boxes [c - h, c + h] (S, p).
 
@@ -416,43 +451,50 @@ def _bound_subboxes(
     per-training-point quantity is an (S, m) array per coordinate (no (S, m, p) temporaries and no
     reductions over a length-p trailing axis), the two quadratic bounds share their lines, and the
     Jacobian products go through one BLAS product. With want_seen False the attained mean values are only
-    those at the centres (the caller does not steer on them)."""
+    those at the centres (the caller does not steer on them).
+
+    termwise False leaves out the two term-by-term mean enclosures (per-term intervals and chord/tangent
+    lines) and keeps the RKHS ones; variance False leaves out the variance (its fields are NaN, the caller
+    supplies bounds valid on a box containing this one). Leaving out enclosures of an intersection keeps it
+    sound, only (possibly) wider; _bnb_chunk does it where the parent box showed they would not help."""
     s2, g = pre.s2, pre.gamma
     S_, p_ = c.shape
     m_ = pre.z_train.shape[0]
     ys = [pre.z_train[None, :, d] - c[:, d : d + 1] for d in range(p_)]  # y_d = z_{i,d} - c_d (S, m)
-    tmin = np.zeros((S_, m_))
-    tmax = np.zeros((S_, m_))
     t0 = np.zeros((S_, m_))
-    for d, yd in enumerate(ys):
-        ay = np.abs(yd)
-        hd = h[:, d : d + 1]
-        near = np.maximum(ay - hd, 0.0)
-        tmin += near * near
-        far = ay + hd
-        tmax += far * far
+    for yd in ys:
         t0 += yd * yd
-    tmin *= g
-    tmax *= g
     t0 *= g
-    emin, emax = np.exp(-tmin), np.exp(-tmax)
     e0 = np.exp(-t0)
     a = pre.alpha[None, :]
-    ap, an = np.maximum(a, 0.0), np.minimum(a, 0.0)
-    hi_int = s2 * np.sum(ap * emin + an * emax, axis=1)
-    lo_int = s2 * np.sum(ap * emax + an * emin, axis=1)
-    dt = tmax - tmin
-    small = dt < 1e-12
-    safe_dt = np.where(small, 1.0, dt)
-    sc = emin * np.where(small, -1.0 + 0.5 * dt, np.expm1(-dt) / safe_dt)
-    (b_hi, c_hi), (b_lo, c_lo) = _upper_lines(pre.alpha, tmin, emin, sc, t0, e0)
-    del sc, dt, safe_dt, small, tmin, tmax, emin, emax
-    hi1, w_hi = _separable_max(pre, b_hi, c_hi, ys, t0, h)
-    nlo1, w_lo = _separable_max(pre, b_lo, c_lo, ys, t0, h)
-    del b_hi, c_hi, b_lo, c_lo
-    hi_lin = s2 * hi1
-    lo_lin = -s2 * nlo1
     mu_c = s2 * (e0 @ pre.alpha)
+    if termwise:
+        tmin = np.zeros((S_, m_))
+        tmax = np.zeros((S_, m_))
+        for d, yd in enumerate(ys):
+            ay = np.abs(yd)
+            hd = h[:, d : d + 1]
+            near = np.maximum(ay - hd, 0.0)
+            tmin += near * near
+            far = ay + hd
+            tmax += far * far
+        tmin *= g
+        tmax *= g
+        emin, emax = np.exp(-tmin), np.exp(-tmax)
+        ap, an = np.maximum(a, 0.0), np.minimum(a, 0.0)
+        hi_int = s2 * np.sum(ap * emin + an * emax, axis=1)
+        lo_int = s2 * np.sum(ap * emax + an * emin, axis=1)
+        dt = tmax - tmin
+        small = dt < 1e-12
+        safe_dt = np.where(small, 1.0, dt)
+        sc = emin * np.where(small, -1.0 + 0.5 * dt, np.expm1(-dt) / safe_dt)
+        (b_hi, c_hi), (b_lo, c_lo) = _upper_lines(pre.alpha, tmin, emin, sc, t0, e0)
+        del sc, dt, safe_dt, small, tmin, tmax, emin, emax
+        hi1, w_hi = _separable_max(pre, b_hi, c_hi, ys, t0, h)
+        nlo1, w_lo = _separable_max(pre, b_lo, c_lo, ys, t0, h)
+        del b_hi, c_hi, b_lo, c_lo
+        hi_tw = np.minimum(hi_int, s2 * hi1)
+        lo_tw = np.maximum(lo_int, -s2 * nlo1)
     r2 = np.sum(h * h, axis=1)
     dk = np.sqrt(2.0 * s2 * -np.expm1(-g * r2)) * (1.0 + 1e-12)
     hi_rk = mu_c + pre.rkhs_norm * dk
@@ -465,8 +507,46 @@ def _bound_subboxes(
     lo_rk = np.maximum(lo_rk, mu_c - lin - taylor)
     zmax2 = np.sum((np.abs(c) + h) ** 2, axis=1)
     mm = pre.mean_margin_base + pre.mean_margin_per_z2 * zmax2 * 2.0
-    mean_hi = np.minimum(np.minimum(hi_int, hi_lin), hi_rk) + mm
-    mean_lo = np.maximum(np.maximum(lo_int, lo_lin), lo_rk) - mm
+    if termwise:
+        mean_hi = np.minimum(hi_tw, hi_rk) + mm
+        mean_lo = np.maximum(lo_tw, lo_rk) - mm
+        termwise_won = (hi_tw < hi_rk) | (lo_tw > lo_rk)
+    else:
+        mean_hi = hi_rk + mm
+        mean_lo = lo_rk - mm
+        termwise_won = np.zeros(S_, dtype=bool)
+        # attained-value candidates: the corners that maximise / minimise the linear Taylor term
+        w_hi = np.sign(grad) * h
+        w_lo = -w_hi
+    if variance:
+        var_lo, var_hi, var_seen = _variance_taylor(pre, ys, e0, h, r2, dk)
+    else:
+        var_lo, var_hi, var_seen = (np.full(S_, np.nan) for _ in range(3))  # three arrays: filled in place
+    if want_seen:
+        mu_pts = _mean_at_fast(pre, np.concatenate([c + w_hi, c + w_lo]))
+        mu_hi_pt, mu_lo_pt = mu_pts[:S_], mu_pts[S_:]
+    else:
+        mu_hi_pt = mu_lo_pt = mu_c
+    return _SubBounds(
+        mean_lo=mean_lo,
+        mean_hi=mean_hi,
+        var_lo=var_lo,
+        var_hi=var_hi,
+        mean_seen_lo=np.minimum(np.minimum(mu_c, mu_lo_pt), mu_hi_pt),
+        mean_seen_hi=np.maximum(np.maximum(mu_c, mu_lo_pt), mu_hi_pt),
+        var_seen=var_seen,
+        termwise_won=termwise_won,
+    )
+
+
+def _variance_taylor(
+    pre: _Prepared, ys: list[np.ndarray], e0: np.ndarray, h: np.ndarray, r2: np.ndarray, dk: np.ndarray
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(var_lo, var_hi, var at the centres) from the Lipschitz and first-order Taylor bounds
+    (see _bound_subboxes_dense for the maths)."""
+    s2, g = pre.s2, pre.gamma
+    S_, m_ = e0.shape
+    p_ = len(ys)
     # variance: one BLAS product for L^{-1} k(Z, c) and the p columns of L^{-1} dk(Z, c)/dc
     k_and_J = np.empty((p_ + 1, S_, m_))
     k_and_J[0] = s2 * e0
@@ -484,8 +564,6 @@ def _bound_subboxes(
     sd_lo = np.sqrt(np.maximum(var_c - vm, 0.0))
     var_hi_lip = (sd_hi + dk) ** 2
     var_lo_lip = np.maximum(sd_lo - dk, 0.0) ** 2
-    if interval_cholesky:
-        raise AssertionError("interval_cholesky goes through _bound_subboxes_dense")
     gvec = -np.stack([np.einsum("sm,sm->s", v_c, VJ[d]) for d in range(p_)], axis=1)
     H = np.empty((S_, p_, p_))
     for d in range(p_):
@@ -506,39 +584,58 @@ def _bound_subboxes(
     var_hi = np.minimum(var_hi_lip, s2 + vm) + vm
     var_lo = np.maximum(var_lo_lip, 0.0)
     var_lo = np.maximum(var_lo - vm, 0.0)
-    if want_seen:
-        mu_pts = _mean_at_fast(pre, np.concatenate([c + w_hi, c + w_lo]))
-        mu_hi_pt, mu_lo_pt = mu_pts[:S_], mu_pts[S_:]
-    else:
-        mu_hi_pt = mu_lo_pt = mu_c
-    return _SubBounds(
-        mean_lo=mean_lo,
-        mean_hi=mean_hi,
-        var_lo=var_lo,
-        var_hi=var_hi,
-        mean_seen_lo=np.minimum(np.minimum(mu_c, mu_lo_pt), mu_hi_pt),
-        mean_seen_hi=np.maximum(np.maximum(mu_c, mu_lo_pt), mu_hi_pt),
-        var_seen=np.clip(var_c, 0.0, s2),
-    )
+    return var_lo, var_hi, np.clip(var_c, 0.0, s2)
 
 
 def _bound_in_slices(
-    pre: _Prepared, c: np.ndarray, h: np.ndarray, bnb: BranchAndBound, want_seen: bool = True
+    pre: _Prepared,
+    c: np.ndarray,
+    h: np.ndarray,
+    bnb: BranchAndBound,
+    want_seen: bool = True,
+    termwise: bool = True,
+    variance: bool = True,
 ) -> _SubBounds:
-    """_bound_subboxes on slices of at most ``bnb.chunk_boxes`` sub-boxes (bounds the temporaries)."""
-    size, ic = bnb.chunk_boxes, bnb.interval_cholesky
+    """_bound_subboxes on slices of at most ``bnb.slice_subboxes`` sub-boxes (bounds the temporaries),
+    the variance on slices of ``bnb.var_slice_subboxes``."""
+    if bnb.interval_cholesky:
+        size = bnb.slice_subboxes
+        parts = [_bound_subboxes_dense(pre, c[s : s + size], h[s : s + size], True) for s in range(0, len(c), size)]
+        return _concat_subbounds(parts)
+    size = bnb.slice_subboxes
+    parts = [
+        _bound_subboxes(pre, c[s : s + size], h[s : s + size], False, want_seen, termwise, False)
+        for s in range(0, c.shape[0], size)
+    ]
+    sb = _concat_subbounds(parts)
+    if variance:
+        vsize = bnb.var_slice_subboxes
+        for s in range(0, c.shape[0], vsize):
+            e = min(c.shape[0], s + vsize)
+            sb.var_lo[s:e], sb.var_hi[s:e], sb.var_seen[s:e] = _variance_bounds(pre, c[s:e], h[s:e])
+    return sb
 
-    def bound(cs: np.ndarray, hs: np.ndarray) -> _SubBounds:
-        if ic:
-            return _bound_subboxes_dense(pre, cs, hs, True)
-        return _bound_subboxes(pre, cs, hs, False, want_seen)
 
-    if c.shape[0] <= size:
-        return bound(c, h)
-    parts = [bound(c[s : s + size], h[s : s + size]) for s in range(0, c.shape[0], size)]
+def _concat_subbounds(parts: list[_SubBounds]) -> _SubBounds:
+    if len(parts) == 1:
+        return parts[0]
     return _SubBounds(
         *(np.concatenate([getattr(p, f) for p in parts]) for f in _SubBounds.__dataclass_fields__)
     )
+
+
+def _variance_bounds(pre: _Prepared, c: np.ndarray, h: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The variance part of _bound_subboxes on its own (the same operations in the same order)."""
+    g = pre.gamma
+    ys = [pre.z_train[None, :, d] - c[:, d : d + 1] for d in range(c.shape[1])]
+    t0 = np.zeros((c.shape[0], pre.z_train.shape[0]))
+    for yd in ys:
+        t0 += yd * yd
+    t0 *= g
+    e0 = np.exp(-t0)
+    r2 = np.sum(h * h, axis=1)
+    dk = np.sqrt(2.0 * pre.s2 * -np.expm1(-g * r2)) * (1.0 + 1e-12)
+    return _variance_taylor(pre, ys, e0, h, r2, dk)
 
 
 def _bounds_1d_grid(
@@ -600,18 +697,50 @@ def _gp_box_bounds(
     pre: _Prepared, zlo: np.ndarray, zhi: np.ndarray, bnb: BranchAndBound
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """Standardised (mu_lo, mu_hi, var_lo, var_hi) over the kernel-input boxes [zlo, zhi] (N, p)."""
+    # BLAS stays on one thread: its products here are small (slice x m x m), and OpenBLAS's own threads
+    # spin-wait between them, which measured 1.5-2.5x more CPU time than one thread.
+    with threadpool_limits(limits=1, user_api="blas"):
+        return _gp_box_bounds_unlimited(pre, zlo, zhi, bnb)
+
+
+def _gp_box_bounds_unlimited(
+    pre: _Prepared, zlo: np.ndarray, zhi: np.ndarray, bnb: BranchAndBound
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     N = zlo.shape[0]
     if zlo.shape[1] == 1 and N >= 64 and bnb.grid_per_lengthscale > 0:
         grid = _bounds_1d_grid(pre, zlo[:, 0], zhi[:, 0], bnb)
         if grid is not None:
             return grid
     out = [np.empty(N) for _ in range(4)]
-    for s in range(0, N, bnb.chunk_boxes):
-        e = min(N, s + bnb.chunk_boxes)
+    threads = _thread_count(bnb)
+    # The chunks do not depend on the thread count, so neither do the results (float results of BLAS
+    # products can depend on how rows are grouped).
+    size = bnb.chunk_boxes
+    starts = range(0, N, size)
+
+    def run(s: int) -> None:
+        e = min(N, s + size)
         res = _bnb_chunk(pre, zlo[s:e], zhi[s:e], bnb)
         for o, r in zip(out, res):
             o[s:e] = r
+
+    if threads <= 1 or len(starts) == 1:
+        for s in starts:
+            run(s)
+    else:
+        # Chunks are independent and write disjoint slices of out; map re-raises any worker's error.
+        with ThreadPoolExecutor(max_workers=threads) as pool:
+            list(pool.map(run, starts))
     return out[0], out[1], out[2], out[3]
+
+
+def _thread_count(bnb: BranchAndBound) -> int:
+    if bnb.threads:
+        return bnb.threads
+    try:
+        return max(1, len(os.sched_getaffinity(0)))
+    except AttributeError:  # not on Linux
+        return max(1, os.cpu_count() or 1)
 
 
 def _bnb_chunk(
@@ -627,6 +756,14 @@ def _bnb_chunk(
       - split in two along its widest side; the halves are alive next round.
     A box's bound in a round is the extreme over its frozen and alive sub-boxes, i.e. over all sub-boxes
     that can hold an extreme; the result is the tightest bound of any round (each is sound).
+
+    Work saved on the halves (both keep every bound sound, since a bound valid on a box is valid on its
+    sub-boxes and an intersection of fewer enclosures still encloses):
+      - the variance is recomputed only where the parent's variance gap exceeded the tolerance; other
+        halves carry the parent's variance bounds and its attained variance (attained in the same box);
+      - the term-by-term mean enclosures (the costliest part) only where one of them was the parent's
+        tightest mean bound; elsewhere the RKHS/Taylor bounds were tighter and stay so as boxes shrink
+        (their slack is second order in the box size).
     """
     n_box = zlo.shape[0]
     inf = np.inf
@@ -639,10 +776,20 @@ def _bnb_chunk(
     owner = np.arange(n_box)
     c = 0.5 * (zlo + zhi)
     h = 0.5 * (zhi - zlo)
+    termwise = np.ones(n_box, dtype=bool)  # bound with the term-by-term mean enclosures
+    with_var = np.ones(n_box, dtype=bool)  # recompute the variance (else: inherited)
+    inh_v_lo = np.full(n_box, np.nan)
+    inh_v_hi = np.full(n_box, np.nan)
+    inh_v_seen = np.full(n_box, np.nan)
     m_scale = np.sqrt(pre.s2)
     for rnd in range(bnb.max_rounds + 1):
         # the attained values of the last round steer nothing, so they are not evaluated there
-        sb = _bound_in_slices(pre, c, h, bnb, want_seen=rnd < bnb.max_rounds)
+        sb = _bound_grouped(pre, c, h, bnb, rnd < bnb.max_rounds, termwise, with_var)
+        if not np.all(with_var):
+            keep = ~with_var
+            sb.var_lo[keep] = inh_v_lo[keep]
+            sb.var_hi[keep] = inh_v_hi[keep]
+            sb.var_seen[keep] = inh_v_seen[keep]
         active = np.zeros(n_box, dtype=bool)
         active[owner] = True
         r_m_hi, r_m_lo = frz_m_hi.copy(), frz_m_lo.copy()
@@ -663,7 +810,7 @@ def _bnb_chunk(
             break
         o = owner
         tol_m = (bnb.rel_tol * (seen_m_hi - seen_m_lo) + bnb.abs_tol * m_scale)[o]
-        tol_v = (bnb.rel_tol * (seen_v_hi - seen_v_lo) + bnb.abs_tol * pre.s2)[o]
+        tol_v = (bnb.rel_tol * (seen_v_hi - seen_v_lo) + bnb.var_abs_tol * pre.s2)[o]
         # Attained values carry float error: beat them by the margins before dropping a sub-box.
         mm = 2.0 * (pre.mean_margin_base + pre.mean_margin_per_z2 * np.sum((np.abs(c) + h) ** 2, axis=1))
         vm = 2.0 * pre.var_margin
@@ -672,7 +819,8 @@ def _bnb_chunk(
         gap_v_hi = sb.var_hi - seen_v_hi[o]
         gap_v_lo = seen_v_lo[o] - sb.var_lo
         useful = (gap_m_hi > -mm) | (gap_m_lo > -mm) | (gap_v_hi > -vm) | (gap_v_lo > -vm)
-        split = (gap_m_hi > tol_m) | (gap_m_lo > tol_m) | (gap_v_hi > tol_v) | (gap_v_lo > tol_v)
+        var_split = with_var & ((gap_v_hi > tol_v) | (gap_v_lo > tol_v))
+        split = (gap_m_hi > tol_m) | (gap_m_lo > tol_m) | var_split
         n_split = int(np.count_nonzero(split))
         if n_split == 0 or 2 * n_split > bnb.max_subboxes:
             break
@@ -682,6 +830,11 @@ def _bnb_chunk(
         np.maximum.at(frz_v_hi, o[frz], sb.var_hi[frz])
         np.minimum.at(frz_v_lo, o[frz], sb.var_lo[frz])
         c, h, owner = c[split], h[split], owner[split]
+        termwise = np.tile((termwise & sb.termwise_won)[split], 2)
+        with_var = np.tile(var_split[split], 2)
+        inh_v_lo = np.tile(sb.var_lo[split], 2)
+        inh_v_hi = np.tile(sb.var_hi[split], 2)
+        inh_v_seen = np.tile(sb.var_seen[split], 2)
         # halve every split sub-box along its widest side (one lengthscale for all sides)
         d = np.argmax(h, axis=1)
         rows = np.arange(c.shape[0])
@@ -693,6 +846,33 @@ def _bnb_chunk(
         h = np.concatenate([h, h])
         owner = np.concatenate([owner, owner])
     return m_lo, m_hi, np.maximum(v_lo, 0.0), np.minimum(v_hi, pre.s2 + 2.0 * pre.var_margin)
+
+
+def _bound_grouped(
+    pre: _Prepared,
+    c: np.ndarray,
+    h: np.ndarray,
+    bnb: BranchAndBound,
+    want_seen: bool,
+    termwise: np.ndarray,
+    with_var: np.ndarray,
+) -> _SubBounds:
+    """_bound_in_slices with the enclosures chosen per sub-box: one call per (termwise, with_var) group,
+    results put back in the sub-boxes' order (variance fields NaN where with_var is False)."""
+    if np.all(termwise) and np.all(with_var):
+        return _bound_in_slices(pre, c, h, bnb, want_seen)
+    n = c.shape[0]
+    fields = _SubBounds.__dataclass_fields__
+    out = {f: np.empty(n, dtype=bool if f == "termwise_won" else np.float64) for f in fields}
+    for tw in (True, False):
+        for va in (True, False):
+            idx = np.flatnonzero((termwise == tw) & (with_var == va))
+            if idx.size == 0:
+                continue
+            part = _bound_in_slices(pre, c[idx], h[idx], bnb, want_seen, tw, va)
+            for f in fields:
+                out[f][idx] = getattr(part, f)
+    return _SubBounds(**out)
 
 
 def _check_state_boxes(lower: Any, upper: Any, n: int, where: str) -> tuple[np.ndarray, np.ndarray]:
