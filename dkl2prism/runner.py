@@ -82,6 +82,9 @@ def run_task(task: Task, out: Path, rep: Reporter | None = None, plots: bool = T
 
     rep = rep or Reporter()
     t_start = time.perf_counter()
+    from dkl2prism.tuning import keep_freed_memory_for_reuse
+
+    keep_freed_memory_for_reuse()  # every stage allocates and frees large temporaries in loops (tuning.py)
     pl.check_task_runs(task)
     dfa = pl.make_dfa(task)  # cheap, and fails early on a bad formula
     rd = RunDir.create(out, Path(task.source).read_text() if task.source else "", {"task": task.name})

@@ -385,3 +385,14 @@ def test_threads_and_slice_sizes_do_not_change_the_bounds() -> None:
         BranchAndBound(threads=-1)
     with pytest.raises(DataError, match="slice"):
         BranchAndBound(var_slice_subboxes=0)
+
+
+def test_allocator_tuning_is_idempotent_and_harmless() -> None:
+    from dkl2prism.tuning import keep_freed_memory_for_reuse
+
+    first = keep_freed_memory_for_reuse()
+    assert keep_freed_memory_for_reuse() == first  # set once per process
+    ap = make_action("gp", seed=51, m=60)
+    lo, hi = boxes(52, 40)
+    pb = action_posterior_bounds(ap, lo, hi)
+    assert count_outside(ap, lo, hi, pb, S=50, seed=53) == (0, 0, 0, 0)

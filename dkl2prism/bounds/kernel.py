@@ -67,6 +67,7 @@ from threadpoolctl import threadpool_limits
 from dkl2prism.bounds.crown import LinearRelaxation, relax_network
 from dkl2prism.errors import DataError
 from dkl2prism.learning.posterior import ActionPosterior, DimPosterior
+from dkl2prism.tuning import keep_freed_memory_for_reuse
 
 _EPS = float(np.finfo(np.float64).eps)
 
@@ -697,6 +698,7 @@ def _gp_box_bounds(
     pre: _Prepared, zlo: np.ndarray, zhi: np.ndarray, bnb: BranchAndBound
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """Standardised (mu_lo, mu_hi, var_lo, var_hi) over the kernel-input boxes [zlo, zhi] (N, p)."""
+    keep_freed_memory_for_reuse()  # the temporaries below are reused millions of times (tuning.py)
     # BLAS stays on one thread: its products here are small (slice x m x m), and OpenBLAS's own threads
     # spin-wait between them, which measured 1.5-2.5x more CPU time than one thread.
     with threadpool_limits(limits=1, user_api="blas"):
