@@ -91,22 +91,30 @@ def learn(task: Task, data: Dataset, rep: Reporter) -> Any:
     return train_model(task.model, task.system, d_a, d_pred, d_hold, task.seed, progress=rep.progress("learn"))
 
 
-def relax(model: Any, partition: Partition) -> tuple[Any, ...] | None:
+def relax(model: Any, partition: Partition, progress: Any = None) -> tuple[Any, ...] | None:
     """CROWN linear relaxation of each action's network over every cell (None for the plain GP)."""
     from dkl2prism.bounds import relax_network
 
     if all(ap.network is None for ap in model.actions):
         return None
-    return tuple(relax_network(ap.network, partition.lower, partition.upper) for ap in model.actions)
+    out = []
+    for a, ap in enumerate(model.actions):
+        out.append(relax_network(ap.network, partition.lower, partition.upper))
+        if progress is not None:
+            progress(f"{a + 1}/{len(model.actions)} actions")
+    return tuple(out)
 
 
-def bound_posteriors(model: Any, partition: Partition, relaxations: tuple[Any, ...] | None) -> CellBounds:
+def bound_posteriors(model: Any, partition: Partition, relaxations: tuple[Any, ...] | None,
+                     progress: Any = None) -> CellBounds:
     from dkl2prism.bounds.kernel import action_posterior_bounds
 
     parts = []
     for a, ap in enumerate(model.actions):
         r = None if relaxations is None else relaxations[a]
         parts.append(action_posterior_bounds(ap, partition.lower, partition.upper, relaxation=r))
+        if progress is not None:
+            progress(f"{a + 1}/{len(model.actions)} actions")
     return CellBounds(
         mean_lo=np.stack([p.mean_lo for p in parts]),
         mean_hi=np.stack([p.mean_hi for p in parts]),

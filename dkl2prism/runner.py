@@ -261,7 +261,8 @@ def _abstract_and_solve(task: Task, rd: Any, rep: Reporter, model: Any, partitio
             timings["relaxation"] = 0.0
         else:
             relaxations = timed("relaxation", f"CROWN relaxation of {len(model.actions)} networks over "
-                                              f"{partition.n_cells} cells", lambda: pl.relax(model, partition))
+                                              f"{partition.n_cells} cells",
+                                lambda: pl.relax(model, partition, rep.progress("relaxation")))
             rd.save_stage("relaxation", relax_key, *_relaxations_to_arrays(relaxations))
         cb_key = _hash("posterior", relax_key)
         if rd.has_stage("posterior", cb_key):
@@ -271,7 +272,7 @@ def _abstract_and_solve(task: Task, rd: Any, rep: Reporter, model: Any, partitio
             timings["posterior_bounds"] = 0.0
         else:
             cb = timed("posterior_bounds", "posterior mean/variance bounds", lambda: pl.bound_posteriors(
-                model, partition, relaxations))
+                model, partition, relaxations, rep.progress("posterior bounds")))
             rd.save_stage("posterior", cb_key, dataclasses.asdict(cb), {})
     else:
         from dkl2prism.refine import bounds_for_refined
