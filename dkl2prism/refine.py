@@ -1,23 +1,35 @@
 """Refinement (paper §IV): split the undecided cells that matter most, reuse what is still valid.
 
-Score of an undecided cell q (p̌(q) < threshold ≤ p̂(q)):
+Which cells. An undecided cell q (p̌(q) < threshold ≤ p̂(q)) is ranked by the volume a split of it
+can be expected to decide, per added state (each split adds one):
 
-    β(q) = (p̂(q) − p̌(q)) · Σ_a Σ_q' (P̂(q, a, q') − P̌(q, a, q'))
+  1. the look-ahead (when :func:`refine_partition` is given a :class:`ChildModel`): for every undecided
+     cell and every dimension d, the two halves are bounded and their IMDP rows built exactly as a
+     refined cell's would be (relaxation as in :func:`child_relaxation`, posterior bounds,
+     transition intervals against the current partition), and one Bellman step is taken against this
+     round's values,
 
-Cells that one refinement can decide come first. Refining q alone only narrows its own rows (a
-child's intervals lie inside its parent's); with the successors' values held, q can turn yes only if
-some action may send mass ≥ threshold into cells already yes, and no only if every action may send
-mass < threshold into cells not yet no:
+         p̌'(c) = max_a min_{P ∈ [P̌, P̂](c, a)} Σ_q' P(q') p̌(q'),
+         p̂'(c) = max over the actions attaining p̌'(c) of max_P Σ_q' P(q') p̂(q')
 
-    can_yes(q) = max_a min(Σ_{q' yes} P̂(q,a,q'), 1 − Σ_{q' not yes} P̌(q,a,q')) ≥ threshold,
-    can_no(q)  = max_a max(Σ_{q' not no} P̌(q,a,q'), 1 − Σ_{q' no} P̂(q,a,q')) < threshold.
+     (successor values from the DFA state the step leads to; leaving X counts 0, the truncation lump
+     0 for p̌ and 1 for p̂). A half is predicted decided if p̌' ≥ threshold or p̂' < threshold. Cells with
+     a predicted decided share s_d(q) > 0 come first, ordered by vol(q)·max_d s_d(q), and are split
+     along argmax_d s_d(q);
+  2. all other undecided cells by vol(q)·h(q), with
 
-The other undecided cells (on Dubins 6,723 of 11,192 have can_yes < 0.5: they wait on undecided
-successors) are refined after these, by β. The score returned is β + B·[can_yes ∨ can_no] with
-B = 1 + max β, so one sort gives that order.
+         h(q) = max( p̌(q)/threshold, (1 − p̂(q))/(1 − threshold), share of q's face neighbours decided ):
 
-The ``count`` best are split in half across the satisfaction boundary that runs through them: along
-the dimension d in which the neighbouring cells' values differ most from the cell's own,
+     how close q is to turning yes, to turning no, or to a decided region. Measured on Dubins (round
+     1 → 2): split cells with p̌ ∈ [0.5, 0.95) were decided in 90 % of cases; cells with p̌ = 0 in
+     3 % (no decided neighbour) to 45 % (half of them decided). The paper's β(q) = (p̂ − p̌) ·
+     Σ_a Σ_q' (P̂ − P̌) ranks the other way (a wide gap first); it is kept as :func:`beta_scores`.
+     The volume factor matters once cells differ in size: a split of a whole cell decides twice the
+     volume of a split of a half for the same added state (decided shares 31.5 % and 35.7 %).
+
+Along which dimension (cells without a predicted gain, and ties). Across the satisfaction boundary
+that runs through the cell: along the dimension d in which the neighbouring cells' values differ most
+from the cell's own,
 
     g_d(q) = mean over the neighbours q± = cell at centre(q) ± width_d(q)·e_d inside X of
              |v(q±) − v(q)|,   v = p̌ + p̂,
@@ -29,21 +41,32 @@ relative to its own width and so prefers a dimension whose image is already far 
 as the fallback for cells whose neighbours all share their value (for the plain GP: the widest side
 relative to the grid step).
 
-Measured Q^? after one / two rounds (same cell counts). Dubins φ1, S-DKL, 9,200 cells a round:
-42.30 / 41.98 % with β and the paper's split rule (it splits x3 in every cell); 39.58 / 38.04 % with
-β and this split rule; 30.62 / 19.87 % with both rules here (Q^yes 43.66 %). 2D φ2, 200 cells a
-round: 17.92 / 16.19 % before, 17.14 / 8.54 % now. Which cells are split, and how, only changes the
-refined partition that is built; soundness does not depend on it.
+Measured Q^? after one / two rounds, Dubins φ1, S-DKL, 9,200 cells a round (38,882 states; initial
+43.72 %): β and the paper's split rule 42.30 / 41.98 %; β + locally-decidable tier + the boundary split
+rule 30.62 / 19.87 %; vol·h alone (no look-ahead) 30.89 / 19.43 %; look-ahead + vol·h 28.06 / 18.74 %
+(Q^yes 44.17 %, Q^no 37.10 %). Tried and dropped: an uneven count (11,192 then 7,211 cells: 30.31 / 24.83 %;
+6,000 then 12,403: 30.94 / 20.02 %, round 2 had only 10,685 undecided cells), a multi-step look-ahead
+(each split cell standing in for its parent with its worse child's p̌: 28.31 / 19.08 %), 2×2 splits
+where no binary split decides anything but a quarter split does (look-ahead over the quarters, ranked
+per added state: 25.27 / 18.49 %, for three times the look-ahead time). What limits
+it: the posterior-mean box in x1 keeps a floor of ≈ 0.08 however small the cell (0.087 wide for a
+box 0.0156 wide in x1, 0.21 for a whole cell against a true image 0.126 wide), so splitting in x1
+decides little and the images of most cells overlap ≥ 2 successor cells per dimension. 2D φ2, 200
+cells a round (initial 20.12 %): 17.92 / 16.19 % with β, 17.14 / 8.54 % with the boundary split rule,
+17.24 / 8.74 % with vol·h alone, 9.91 / 7.74 % with the look-ahead (round 2 found only 197 undecided
+cells). The look-ahead costs ≈ 20–40 s a round on Dubins (2 cores; rows of 3 × 2 halves of every
+undecided cell), against ≈ 1 s without it.
 
-Children inherit their parent's linear relaxation (a linear bound valid on a box is valid on every
-sub-box), evaluated on the child box: no CROWN re-run. Posterior bounds are recomputed only for the
-new cells; kept cells keep theirs. Children keep the parent's label, so the partition stays
+Which cells are split, and how, only changes the refined partition that is built; soundness does not
+depend on it. Children get a fresh CROWN pass intersected with their parent's linear relaxation
+evaluated on the child box (a linear bound valid on a box is valid on every sub-box; the parent's alone
+keeps a floor, see :func:`child_relaxation`). Posterior bounds are recomputed only
+for the new cells; kept cells keep theirs. Children keep the parent's label, so the partition stays
 region-respecting.
 """
 
 from __future__ import annotations
 
-import dataclasses
 from dataclasses import dataclass
 from typing import Any
 
@@ -59,15 +82,16 @@ class RefinementPlan:
     split_cells: np.ndarray  # cells of the previous partition that were split
     split_dims: np.ndarray
     n_kept: int
+    n_predicted: int = 0  # split cells whose look-ahead decides some of their volume (0 without a look-ahead)
 
     @property
     def n_new(self) -> int:
         return self.partition.n_cells - self.n_kept
 
 
-def scores(round_: Any, threshold: float) -> np.ndarray:
-    """The refinement priority of every cell: β(q), plus B = 1 + max β where q is locally decidable
-    (module docstring); 0 for decided cells."""
+def beta_scores(round_: Any, threshold: float) -> np.ndarray:
+    """The paper's β(q) = (p̂ − p̌)·Σ_a Σ_q' (P̂ − P̌), plus B = 1 + max β where q is locally decidable; 0 for
+    decided cells. The previous rule's ranking, kept for comparison (module docstring)."""
     imdp = round_.imdp
     tables = round_.tables
     p_lo, p_hi = tables.cell_bounds()
@@ -171,21 +195,21 @@ def relaxation_split_dims(round_: Any, cells: np.ndarray) -> np.ndarray:
     return np.argmin(cost, axis=1)
 
 
-def refine_partition(round_: Any, count: int, threshold: float = 0.95) -> RefinementPlan:
-    beta = scores(round_, threshold)
-    cand = np.flatnonzero(beta > 0)
-    if cand.size == 0:
-        P = round_.partition
-        return RefinementPlan(P, np.arange(P.n_cells), np.zeros(0, np.int64), np.zeros(0, np.int64), P.n_cells)
-    best = cand[np.argsort(-beta[cand], kind="stable")[:count]]
-    best = np.sort(best)
-    dims = choose_split_dims(round_, best)
-    new, parent = round_.partition.split(best, dims)
-    return RefinementPlan(new, parent, best, dims, round_.partition.n_cells - len(best))
+def child_relaxation(parent_relax: Any, ap: Any, parent: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> Any:
+    """The relaxation of ``ap``'s network on the child boxes [lo, hi] inside cells ``parent``: a fresh CROWN
+    pass on the children, its output box intersected with the parent's lines over the child (both hold).
+
+    Why not the parent's lines alone: they carry the slack of the parent's unstable ReLUs, which does not
+    shrink with the child (Dubins S-DKL, x1 output on an eighth of a cell: 0.055 wide from the parent's
+    lines, 0.020 fresh, 0.017 sampled). CROWN on 18,400 children takes about a second per action."""
+    from dkl2prism.bounds import relax_network
+
+    return parent_relax.on_boxes(parent, lo, hi).tightened_with(relax_network(ap.network, lo, hi))
 
 
 def bounds_for_refined(model: Any, prev: Any, plan: RefinementPlan) -> tuple[Any, Any]:
     """Relaxations and posterior bounds on the refined partition, recomputing only the new cells."""
+    from dkl2prism.bounds.crown import LinearRelaxation
     from dkl2prism.bounds.kernel import action_posterior_bounds
     from dkl2prism.pipeline import CellBounds
 
@@ -197,9 +221,10 @@ def bounds_for_refined(model: Any, prev: Any, plan: RefinementPlan) -> tuple[Any
     relaxations = None
     relax_new = None
     if prev.relaxations is not None:
-        relaxations = tuple(r.on_boxes(plan.parent, P.lower, P.upper) for r in prev.relaxations)
-        relax_new = tuple(dataclasses.replace(r, **{f.name: getattr(r, f.name)[new] for f in dataclasses.fields(r)})
-                          for r in relaxations)
+        kept_relax = tuple(r.on_boxes(plan.parent[kept], P.lower[kept], P.upper[kept]) for r in prev.relaxations)
+        relax_new = tuple(child_relaxation(r, ap, plan.parent[new], P.lower[new], P.upper[new])
+                          for r, ap in zip(prev.relaxations, model.actions))
+        relaxations = tuple(LinearRelaxation.concat([k, rn]) for k, rn in zip(kept_relax, relax_new))
     parts = []
     for a, ap in enumerate(model.actions):
         r = None if relax_new is None else relax_new[a]
@@ -211,3 +236,202 @@ def bounds_for_refined(model: Any, prev: Any, plan: RefinementPlan) -> tuple[Any
     kept_cb = prev.cell_bounds.take(plan.parent[kept])
     cb = CellBounds.concat([kept_cb, new_cb])
     return relaxations, cb
+
+
+# ---------------------------------------------------------------------------------------------------
+# Look-ahead: the rows a split would give, and whether they decide the children
+
+
+@dataclass(frozen=True)
+class ChildModel:
+    """What it takes to build a prospective child's IMDP rows: the learned model and the abstraction settings."""
+
+    model: Any
+    noise_var: np.ndarray
+    truncation: float = 1e-9
+
+
+def halves(P: Partition, cells: np.ndarray, dims: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(parent, lower, upper) of the two halves of cells[i] along dims[i]: lower half first, then upper."""
+    lo, hi = P.lower[cells], P.upper[cells]
+    k = np.arange(len(cells))
+    mid = 0.5 * (lo[k, dims] + hi[k, dims])
+    hi1, lo2 = hi.copy(), lo.copy()
+    hi1[k, dims] = mid
+    lo2[k, dims] = mid
+    return np.concatenate([cells, cells]), np.concatenate([lo, lo2]), np.concatenate([hi1, hi])
+
+
+def box_bounds(child_model: ChildModel, prev: Any, parent: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> Any:
+    """Posterior bounds over boxes inside cells ``parent`` of prev's partition (as for a refined cell)."""
+    from dkl2prism.bounds.kernel import action_posterior_bounds
+    from dkl2prism.pipeline import CellBounds
+
+    parts = []
+    for a, ap in enumerate(child_model.model.actions):
+        r = None if prev.relaxations is None else child_relaxation(prev.relaxations[a], ap, parent, lo, hi)
+        parts.append(action_posterior_bounds(ap, lo, hi, relaxation=r))
+    return CellBounds(
+        mean_lo=np.stack([p.mean_lo for p in parts]), mean_hi=np.stack([p.mean_hi for p in parts]),
+        var_lo=np.stack([p.var_lo for p in parts]), var_hi=np.stack([p.var_hi for p in parts]),
+    )
+
+
+def _resolve(row_ptr: np.ndarray, lo: np.ndarray, hi: np.ndarray, v: np.ndarray, nature_min: bool) -> np.ndarray:
+    """Σ p·v of each row under nature's worst (min) or best (max) distribution within [lo, hi]:
+    lower bounds first, then the remaining mass 1 − Σ lo poured into the successors in order of
+    increasing (min) or decreasing (max) value, each up to its upper bound (rows with Σ lo ≤ 1 ≤ Σ hi).
+
+    A row whose successors all have the same value v is worth v whatever nature does; only the other
+    rows are sorted (in the '?' band most rows see only p̌ = 0). The sort key is row + value/2 (values
+    in [0, 1]): values closer than ~1e-10 may swap, which moves the result by less than that."""
+    n_rows = len(row_ptr) - 1
+    out = np.zeros(n_rows)
+    lens = np.diff(row_ptr)
+    nonempty = lens > 0
+    starts = row_ptr[:-1][nonempty]
+    v_min = np.full(n_rows, np.inf)
+    v_max = np.full(n_rows, -np.inf)
+    v_min[nonempty] = np.minimum.reduceat(v, starts)
+    v_max[nonempty] = np.maximum.reduceat(v, starts)
+    flat = nonempty & (v_max - v_min <= 0.0)
+    out[flat] = v_min[flat]
+    rows = np.flatnonzero(nonempty & ~flat)
+    if rows.size == 0:
+        return out
+    r_len = lens[rows]
+    ptr = np.concatenate([[0], np.cumsum(r_len)])
+    idx = np.repeat(row_ptr[rows] - ptr[:-1], r_len) + np.arange(ptr[-1])
+    lo, hi, v = lo[idx], hi[idx], v[idx]
+    entry_row = np.repeat(np.arange(rows.size), r_len)
+    order = np.argsort(entry_row + 0.5 * (v if nature_min else 1.0 - v))
+    lo, hi, v = lo[order], hi[order], v[order]
+    slack = hi - lo
+    remaining = 1.0 - np.bincount(entry_row, weights=lo, minlength=rows.size)
+    csum = np.cumsum(slack)
+    before = np.where(ptr[:-1] > 0, csum[np.maximum(ptr[:-1] - 1, 0)], 0.0)  # Σ slack of the earlier rows
+    p = lo + np.clip(remaining[entry_row] - (csum - slack - before[entry_row]), 0.0, slack)
+    out[rows] = np.bincount(entry_row, weights=p * v, minlength=rows.size)
+    return out
+
+def one_step_values(round_: Any, child_model: ChildModel, parent: np.ndarray, lo: np.ndarray,
+                    hi: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(p̌', p̂') of boxes inside cells ``parent`` after one Bellman step against the round's values.
+
+    Each box's rows are built as a refined cell's would be; successors keep this round's p̌ / p̂ (from
+    the DFA state the box's first step leads to). p̌' = max_a of nature's worst value; p̂' = the best
+    value of an action attaining p̌' (the strategy's choice among ties is not known)."""
+    from dkl2prism.abstraction.builder import build_rows
+
+    P, T = round_.partition, round_.tables
+    N = P.n_cells
+    cb = box_bounds(child_model, round_, parent, lo, hi)
+    A = cb.mean_lo.shape[0]
+    s0 = T.initial_dfa_state(parent)
+    # successor values: cells by their DFA state, then outside (fails) and the truncation lump (0 for p̌,
+    # 1 for p̂); a product pair never built counts as 0 / 1
+    v_lo_all = np.nan_to_num(T.p_lo, nan=0.0)
+    v_hi_all = np.nan_to_num(T.p_hi, nan=1.0)
+    lower = np.zeros((len(parent), A))
+    upper = np.zeros((len(parent), A))
+    for c0 in range(0, len(parent), N):  # build_rows takes at most N boxes at once
+        sl = slice(c0, min(c0 + N, len(parent)))
+        C = sl.stop - sl.start
+        block = build_rows(P, np.arange(C), cb.mean_lo[:, sl], cb.mean_hi[:, sl], cb.var_lo[:, sl],
+                           cb.var_hi[:, sl], child_model.noise_var, child_model.truncation)
+        entry_row = np.repeat(np.arange(block.n_rows), np.diff(block.row_ptr))
+        src_state = s0[sl][entry_row // A]
+        col = block.col
+        is_cell = col < N
+        cc = np.where(is_cell, col, 0)
+        nxt = T.dfa_delta[src_state, T.cell_letter[cc]]
+        v_lo = np.where(is_cell, v_lo_all[cc, nxt], 0.0)
+        v_hi = np.where(is_cell, v_hi_all[cc, nxt], np.where(col == N, 0.0, 1.0))
+        lower[sl] = _resolve(block.row_ptr, block.lo, block.hi, v_lo, True).reshape(C, A)
+        upper[sl] = _resolve(block.row_ptr, block.lo, block.hi, v_hi, False).reshape(C, A)
+    best_lo = lower.max(axis=1)
+    best_hi = np.where(lower >= best_lo[:, None] - 1e-12, upper, -np.inf).max(axis=1)
+    return best_lo, best_hi
+
+
+def split_outlook(round_: Any, child_model: ChildModel, cells: np.ndarray, threshold: float) -> np.ndarray:
+    """(len(cells), n): share of each cell's volume that one Bellman step decides if it is halved along d."""
+    P = round_.partition
+    out = np.zeros((len(cells), P.dim))
+    for d in range(P.dim):
+        parent, lo, hi = halves(P, cells, np.full(len(cells), d))
+        p_lo, p_hi = one_step_values(round_, child_model, parent, lo, hi)
+        decided = (p_lo >= threshold) | (p_hi < threshold)
+        out[:, d] = 0.5 * decided.reshape(2, -1).sum(axis=0)
+    return out
+
+
+def decided_neighbour_share(round_: Any, threshold: float, cells: np.ndarray) -> np.ndarray:
+    """Share of each cell's face neighbours (one cell width away, inside X) that are decided."""
+    P = round_.partition
+    p_lo, p_hi = round_.tables.cell_bounds()
+    decided = (np.nan_to_num(p_lo) >= threshold) | (np.nan_to_num(p_hi, nan=1.0) < threshold)
+    lo, hi = P.lower[cells], P.upper[cells]
+    centre, width = 0.5 * (lo + hi), hi - lo
+    X_lo, X_hi = P.state_space.lower, P.state_space.upper
+    total = np.zeros(len(cells))
+    sides = np.zeros(len(cells))
+    for d in range(P.dim):
+        for sign in (-1.0, 1.0):
+            x = centre.copy()
+            x[:, d] += sign * width[:, d]
+            inside = (x[:, d] > X_lo[d]) & (x[:, d] < X_hi[d])
+            total[inside] += decided[P.locate(x[inside])]
+            sides[inside] += 1.0
+    return total / np.maximum(sides, 1.0)
+
+
+def priority(round_: Any, cells: np.ndarray, threshold: float) -> np.ndarray:
+    """h(q) = max(p̌/threshold, (1 − p̂)/(1 − threshold), share of decided face neighbours) of undecided cells:
+    how close a cell is to being decided (module docstring)."""
+    p_lo, p_hi = round_.tables.cell_bounds()
+    p_lo, p_hi = np.nan_to_num(p_lo[cells]), np.nan_to_num(p_hi[cells], nan=1.0)
+    return np.maximum.reduce([p_lo / threshold, (1.0 - p_hi) / (1.0 - threshold),
+                              decided_neighbour_share(round_, threshold, cells)])
+
+
+def scores(round_: Any, threshold: float) -> np.ndarray:
+    """The refinement priority of every cell without the look-ahead: vol(q)/max vol · (h(q) + 10⁻³) for
+    undecided cells (so every one is above 0), 0 for decided ones; ties go to the lower index."""
+    P = round_.partition
+    p_lo, p_hi = round_.tables.cell_bounds()
+    p_lo, p_hi = np.nan_to_num(p_lo), np.nan_to_num(p_hi, nan=1.0)
+    cand = np.flatnonzero((p_lo < threshold) & (p_hi >= threshold))
+    out = np.zeros(P.n_cells)
+    out[cand] = P.volumes[cand] / P.volumes.max() * (priority(round_, cand, threshold) + 1e-3)
+    return out
+
+
+def refine_partition(round_: Any, count: int, threshold: float = 0.95,
+                     child_model: ChildModel | None = None) -> RefinementPlan:
+    """Split (at most) ``count`` undecided cells of the round in half (module docstring).
+
+    With ``child_model`` the halves that one Bellman step would decide are computed (the look-ahead) and
+    those cells come first, split along the dimension that decides most; without it, cells are ranked by
+    volume × :func:`priority` alone and split by :func:`choose_split_dims`."""
+    P = round_.partition
+    p_lo, p_hi = round_.tables.cell_bounds()
+    p_lo, p_hi = np.nan_to_num(p_lo), np.nan_to_num(p_hi, nan=1.0)
+    cand = np.flatnonzero((p_lo < threshold) & (p_hi >= threshold))
+    if cand.size == 0 or count <= 0:
+        return RefinementPlan(P, np.arange(P.n_cells), np.zeros(0, np.int64), np.zeros(0, np.int64), P.n_cells)
+    vol = P.volumes[cand] / P.volumes.max()
+    key = scores(round_, threshold)[cand]
+    dims = choose_split_dims(round_, cand)
+    gain = np.zeros(cand.size)
+    if child_model is not None:
+        outlook = split_outlook(round_, child_model, cand, threshold)
+        prefer = outlook + 1e-3 * (np.arange(P.dim)[None, :] == dims[:, None])  # ties → the boundary rule
+        dims = np.argmax(prefer, axis=1)
+        gain = outlook.max(axis=1)
+        key = key + np.where(gain > 0, 10.0 + gain * vol, 0.0)  # above every key without a predicted gain
+    chosen = np.argsort(-key, kind="stable")[:count]
+    chosen = chosen[np.argsort(cand[chosen])]
+    best, best_dims = cand[chosen], dims[chosen]
+    new, parent = P.split(best, best_dims)
+    return RefinementPlan(new, parent, best, best_dims, P.n_cells - len(best), int(np.count_nonzero(gain[chosen])))

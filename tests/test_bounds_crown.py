@@ -182,3 +182,32 @@ def test_autolirpa_adapter_is_explicit_about_availability() -> None:
         return
     R = relax_network_autolirpa(net, np.zeros((2, 3)), np.ones((2, 3)))  # pragma: no cover
     assert check_sound(net, R, np.zeros((2, 3)), np.ones((2, 3)), S=100, seed=0) == 0  # pragma: no cover
+
+
+def test_child_relaxation_fresh_crown_intersected_is_sound_and_tighter() -> None:
+    """Refinement's child relaxation: a fresh CROWN pass on the child with the output box it and the
+    parent's lines imply. Sound at sampled points (lines and box), never wider than either part, and on
+    small children clearly tighter than the parent's lines alone (their unstable-ReLU slack stays)."""
+    from dkl2prism.refine import child_relaxation
+
+    rng = np.random.default_rng(11)
+    net = random_net(12, [3, 64, 64, 3])
+    lo = rng.uniform(-2.0, 1.0, (60, 3))
+    hi = lo + 1.0
+    R = relax_network(net, lo, hi)
+    parent = np.repeat(np.arange(60), 4)
+    w = 0.125
+    c_lo = np.repeat(lo, 4, axis=0) + rng.uniform(0.0, 1.0 - w, (240, 3))
+    c_hi = c_lo + w
+    inherited = R.on_boxes(parent, c_lo, c_hi)
+    action = type("Action", (), {"network": net})()  # child_relaxation reads only .network
+    C = child_relaxation(R, action, parent, c_lo, c_hi)
+    assert check_sound(net, C, c_lo, c_hi, S=300, seed=13) == 0  # 240 x 300 x 3 pairs
+    assert np.all(C.out_lo >= inherited.out_lo) and np.all(C.out_hi <= inherited.out_hi)
+    fresh = relax_network(net, c_lo, c_hi)
+    assert np.all(C.out_lo >= fresh.out_lo) and np.all(C.out_hi <= fresh.out_hi)
+    assert np.mean(C.out_hi - C.out_lo) < 0.8 * np.mean(inherited.out_hi - inherited.out_lo)
+    both = LinearRelaxation.concat([R.rows(np.array([0, 1])), R.rows(np.array([2]))])
+    np.testing.assert_array_equal(both.A_hi, R.A_hi[:3])
+    with pytest.raises(DataError, match="same boxes"):
+        R.rows(np.array([0])).tightened_with(R.rows(np.array([1])))

@@ -266,6 +266,14 @@ def test_one_dimensional_grid_path_is_sound_and_tight() -> None:
     pd = action_posterior_bounds(ap, lo[100:300], hi[100:300], bnb=direct)
     w_grid = np.mean(pg.mean_hi[100:300] - pg.mean_lo[100:300])
     assert w_grid <= 1.2 * np.mean(pd.mean_hi - pd.mean_lo) + 1e-6
+    # refined cells: kernel-input intervals far narrower than lengthscale / 256 still get a grid this fine
+    # (the step follows the boxes), so the grid bound stays close to the direct one
+    lo_n = lo + 0.5 * (hi - lo)
+    hi_n = lo_n + 1e-3 * (hi - lo)
+    pn = action_posterior_bounds(ap, lo_n, hi_n, bnb=grid)
+    pdn = action_posterior_bounds(ap, lo_n[:300], hi_n[:300], bnb=direct)
+    assert count_outside(ap, lo_n, hi_n, pn, S=20, seed=19) == (0, 0, 0, 0)
+    assert np.mean(pn.mean_hi[:300] - pn.mean_lo[:300]) <= 1.3 * np.mean(pdn.mean_hi - pdn.mean_lo) + 1e-9
 
 
 def test_range_reduce_matches_brute_force() -> None:

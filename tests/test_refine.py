@@ -69,7 +69,7 @@ def _imdp(rows: list[tuple[int, list[tuple[int, float, float]]]], n_cells: int) 
 
 
 def test_locally_decidable_hand_checked() -> None:
-    from dkl2prism.refine import locally_decidable, scores
+    from dkl2prism.refine import beta_scores, locally_decidable
 
     # cell 0 yes, cell 1 no, cells 2..4 undecided; threshold 0.9
     p_lo = np.array([0.95, 0.0, 0.3, 0.3, 0.3])
@@ -87,6 +87,6 @@ def test_locally_decidable_hand_checked() -> None:
     ]
     r = SimpleNamespace(imdp=_imdp(rows, 5), tables=_Tables(p_lo, p_hi))
     assert locally_decidable(r, 0.9).tolist() == [True, True, True, False, True]
-    beta = scores(SimpleNamespace(imdp=r.imdp, tables=r.tables), 0.9)
+    beta = beta_scores(SimpleNamespace(imdp=r.imdp, tables=r.tables), 0.9)
     assert beta[0] == 0.0 and beta[1] == 0.0  # decided
     assert beta[2] > beta[3] and beta[4] > beta[3] > 0.0  # decidable first

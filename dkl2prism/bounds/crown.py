@@ -25,6 +25,8 @@ bounds is far below 1e-10 * (1 + mag_K) for any realistic depth and width (it is
 
 from __future__ import annotations
 
+import dataclasses
+from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -97,6 +99,26 @@ class LinearRelaxation:
         out_lo = np.maximum(c_lo - slack, self.out_lo[parent])
         out_hi = np.minimum(c_hi + slack, self.out_hi[parent])
         return LinearRelaxation(lo, hi, A_lo, b_lo, A_hi, b_hi, out_lo, out_hi)
+
+    def tightened_with(self, other: LinearRelaxation) -> LinearRelaxation:
+        """``other``'s linear bounds (of the same boxes) with the output box both imply: each holds on
+        every box, so their intersection does. Refinement uses it with a fresh CROWN pass on a child,
+        whose lines are far tighter than the parent's when the child is small (its ReLUs are stable)."""
+        if not (np.array_equal(self.lower, other.lower) and np.array_equal(self.upper, other.upper)):
+            raise DataError("tightened_with: both relaxations must be of the same boxes")
+        out_lo = np.maximum(self.out_lo, other.out_lo)
+        out_hi = np.minimum(self.out_hi, other.out_hi)
+        return LinearRelaxation(other.lower, other.upper, other.A_lo, other.b_lo, other.A_hi, other.b_hi,
+                                out_lo, out_hi)
+
+    def rows(self, idx: np.ndarray) -> LinearRelaxation:
+        """The bounds of boxes ``idx`` only."""
+        return LinearRelaxation(*(getattr(self, f.name)[idx] for f in dataclasses.fields(self)))
+
+    @staticmethod
+    def concat(parts: Sequence[LinearRelaxation]) -> LinearRelaxation:
+        return LinearRelaxation(*(np.concatenate([getattr(p, f.name) for p in parts])
+                                  for f in dataclasses.fields(LinearRelaxation)))
 
 
 def concretize(
@@ -332,12 +354,19 @@ def relax_network(
     widest = max(int(W.shape[0]) for W, _ in maps) * max(max(int(W.shape[1]) for W, _ in maps), d_in)
     chunk = max(1, _CHUNK_ELEMENTS // max(widest, 1))
     parts: list[tuple[np.ndarray, ...]] = []
-    with torch.no_grad():
-        for s in range(0, N, chunk):
-            lo = torch.from_numpy(lo_np[s : s + chunk])
-            hi = torch.from_numpy(hi_np[s : s + chunk])
-            parts.append(tuple(t.numpy() for t in _crown_chunk(maps, lo, hi, lower_slope)))
-        mag = _magnitude(maps, lo_np, hi_np)
+    threads = torch.get_num_threads()
+    # One intra-op thread: the products per chunk are small, and torch's OpenMP threads spin between them;
+    # on the 2-core development machine under load, 2 threads took 8.3 s per Dubins action against 0.86 s.
+    torch.set_num_threads(1)
+    try:
+        with torch.no_grad():
+            for s in range(0, N, chunk):
+                lo = torch.from_numpy(lo_np[s : s + chunk])
+                hi = torch.from_numpy(hi_np[s : s + chunk])
+                parts.append(tuple(t.numpy() for t in _crown_chunk(maps, lo, hi, lower_slope)))
+            mag = _magnitude(maps, lo_np, hi_np)
+    finally:
+        torch.set_num_threads(threads)
     if N == 0:
         empty3 = np.zeros((0, d_out, d_in))
         empty2 = np.zeros((0, d_out))

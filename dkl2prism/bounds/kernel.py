@@ -645,13 +645,25 @@ def _bounds_1d_grid(
     """One-dimensional kernel inputs (S-DKL): bound once on a fine grid of intervals covering all boxes,
     then each box's bound is the extreme over the grid intervals that cover it (a range-max query on a
     sparse table). Sound because the covering intervals' union contains the box; the over-reach is at
-    most one grid step (lengthscale / grid_per_lengthscale) at each end. None if the grid would be too big."""
+    most one grid step at each end. The step is lengthscale / grid_per_lengthscale, or an eighth of the
+    narrow boxes' width (their 10 % quantile) where that is finer: with a fixed step a refined cell's
+    interval (on Dubins 0.02 wide against a step of 0.02) would be bounded over up to three times its width.
+    None (bound each box directly) if the grid it needs would be too big."""
     a, b = float(np.min(zlo)), float(np.max(zhi))
     length = 1.0 / np.sqrt(2.0 * pre.gamma)
-    step = length / bnb.grid_per_lengthscale
+    coarse = length / bnb.grid_per_lengthscale
+    step = coarse
+    widths = zhi - zlo
+    narrow = float(np.quantile(widths, 0.1)) / 32.0
+    if narrow > 0.0:
+        step = min(step, narrow)
+    G_max = min(2**20, max(4 * zlo.shape[0], 4096))
+    if (b - a) / step > G_max:
+        wanted = step
+        step = (b - a) / G_max  # as fine as the size limit allows
+        if step > coarse or step > 4.0 * wanted:
+            return None  # too coarse for these boxes: bound each box directly
     G = max(1, int(np.ceil((b - a) / step)))
-    if G > 4 * zlo.shape[0] or G > 2**20:
-        return None
     edges = a + step * np.arange(G + 1)
     edges[-1] = max(b, edges[-1])
     c = (0.5 * (edges[:-1] + edges[1:]))[:, None]
