@@ -19,6 +19,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from dkl2prism.config import load_task  # noqa: E402
+from dkl2prism.errors import Dkl2PrismError  # noqa: E402
 from dkl2prism.report import Reporter  # noqa: E402
 from dkl2prism.runner import print_summary_table, run_task  # noqa: E402
 
@@ -41,13 +42,30 @@ def main() -> None:
     args = ap.parse_args()
     out_dir = ROOT / "benchmarks" / "results"
     out_dir.mkdir(parents=True, exist_ok=True)
+    failed = []
     for name in args.only.split(","):
+        if name not in EXPERIMENTS:
+            sys.exit(f"unknown experiment {name!r}; known: {', '.join(EXPERIMENTS)}")
         spec, kind, n_ref, count = EXPERIMENTS[name]
         task = load_task(ROOT / "specs" / f"{spec}.toml").with_model_kind(kind)
         task = task.with_refinement(n_ref if args.refinements is None else args.refinements, count)
         run_dir = ROOT / "runs" / "bench" / name
         t0 = time.perf_counter()
-        run = run_task(task, run_dir, Reporter(verbose=True))
+        try:
+            run = run_task(task, run_dir, Reporter(verbose=True))
+        except Dkl2PrismError as exc:
+            # record why the experiment could not finish (and keep going with the others)
+            print(f"{name}: failed: {exc}", file=sys.stderr)
+            failed.append(name)
+            target = out_dir / f"{name}.json"
+            if target.exists() and "error" not in json.loads(target.read_text()):
+                target = out_dir / f"{name}.error.json"  # never overwrite a finished result with a failure
+            target.write_text(json.dumps({
+                "experiment": name, "error": f"{type(exc).__name__}: {exc}",
+                "wall_s": time.perf_counter() - t0,
+                "peak_rss_gb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1e6,
+            }, indent=2) + "\n")
+            continue
         wall = time.perf_counter() - t0
         print(print_summary_table(run.summary))
         result = dict(run.summary)
@@ -60,6 +78,8 @@ def main() -> None:
             rep = validate_run(run_dir, cells=60, runs=200, horizon=200, seed=0, rep=Reporter())
             result["validation"] = {k: v for k, v in rep.items() if k != "rows"}
         (out_dir / f"{name}.json").write_text(json.dumps(result, indent=2, default=float) + "\n")
+    if failed:
+        sys.exit(f"failed: {', '.join(failed)}")
 
 
 if __name__ == "__main__":

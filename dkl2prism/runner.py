@@ -170,12 +170,16 @@ def _all_rounds(task: Task, rd: Any, rep: Reporter, model: Any, partition: Parti
                                  export=export if task.refine.rounds == 0 else None)
     rounds = [round0]
     if task.refine.rounds > 0:
-        from dkl2prism.refine import refine_partition
+        from dkl2prism.refine import ChildModel, refine_partition
 
+        look_ahead = (ChildModel(model, task.system.noise_var, task.abstraction.truncation)
+                      if task.refine.look_ahead else None)
         for k in range(1, task.refine.rounds + 1):
             prev = rounds[-1]
-            with rep.stage("refine", f"refinement {k}/{task.refine.rounds}: choosing {task.refine.count} cells"):
-                plan = refine_partition(prev, task.refine.count, threshold=task.synthesis.threshold)
+            with rep.stage("refine", f"refinement {k}/{task.refine.rounds}: choosing {task.refine.count} cells"
+                           + (" (look-ahead)" if look_ahead else "")):
+                plan = refine_partition(prev, task.refine.count, threshold=task.synthesis.threshold,
+                                        child_model=look_ahead)
             if plan.n_new == 0:
                 rep.info("  no undecided cell left to refine: stopping refinement early")
                 break

@@ -71,9 +71,9 @@ def refined(tmp_path_factory: pytest.TempPathFactory, task: Task) -> Refined:
     plans: list[Any] = []
     original = refine.refine_partition
 
-    def spy(round_: Any, count: int, threshold: float = 0.95) -> Any:
+    def spy(round_: Any, count: int, threshold: float = 0.95, **kw: Any) -> Any:
         seen.append(round_)
-        plan = original(round_, count, threshold=threshold)
+        plan = original(round_, count, threshold=threshold, **kw)
         plans.append(plan)
         return plan
 

@@ -65,6 +65,11 @@ TRUNCATED = "truncated"
 LUMP_EPSILON = 1e-300  # ε: the lump's lower bound (positive for Storm, negligible for the values)
 CHUNK_PAIRS = 1 << 21  # (row, candidate) pairs evaluated at once: bounds memory to a few hundred MB
 REACH_TAIL_SHARE = 1e-2  # the per-side tail beyond the reach box is below truncation·share/(2n)
+# Kept transitions one build_rows call may produce. The rows cost 24 bytes per transition here, the product
+# as much again and Storm ≈ 110 bytes per transition (measured on the refined Dubins product): 10⁸ is about
+# 16 GB in all, the most the 24 GB development machine can hold. Larger abstractions stop with an error that
+# names the cause (usually wide mean boxes) instead of exhausting memory later.
+MAX_TRANSITIONS = 100_000_000
 
 Progress = Callable[[str], None]  # receives one line of text per chunk (the project's convention)
 
@@ -308,9 +313,11 @@ def build_rows(
 
     lens = g1 - g0 + 1
     bounds = _chunk_bounds(lens, index.max_count, CHUNK_PAIRS)
-    pieces: list[tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]] = []
+    # one list per field, so that each can be joined and freed in turn (peak: the result + one field)
+    parts: tuple[list[np.ndarray], ...] = ([], [], [], [], [])  # counts, col, lo, hi, lump_hi
     n_candidates = 0
     n_dropped = 0
+    n_kept = 0
     for r0, r1 in zip(bounds[:-1], bounds[1:]):  # loop over chunks of rows, not over cells
         sl = slice(int(r0), int(r1))
         piece, n_cand, n_drop = _rows_chunk(
@@ -327,17 +334,17 @@ def build_rows(
             unlisted_hi[sl],
             float(truncation),
         )
-        pieces.append(piece)
+        for part, arr in zip(parts, piece):
+            part.append(arr)
         n_candidates += n_cand
         n_dropped += n_drop
+        n_kept += int(piece[1].shape[0])
+        if n_kept > MAX_TRANSITIONS:
+            _too_many_transitions(n_kept, int(r1), R, m_hi - m_lo, index.step)
         if progress is not None:
             progress(f"transition rows {int(r1)}/{R} ({100.0 * int(r1) / max(R, 1):.0f} %)")
-    if pieces:
-        counts = np.concatenate([p[0] for p in pieces])
-        col = np.concatenate([p[1] for p in pieces])
-        lo = np.concatenate([p[2] for p in pieces])
-        hi = np.concatenate([p[3] for p in pieces])
-        lump_hi = np.concatenate([p[4] for p in pieces])
+    if parts[0]:
+        counts, col, lo, hi, lump_hi = (_join_and_clear(part) for part in parts)
     else:
         counts = np.zeros(0, dtype=np.int64)
         col = np.zeros(0, dtype=np.int64)
@@ -360,6 +367,24 @@ def build_rows(
         n_dropped=n_dropped,
         seconds=time.perf_counter() - t0,
     )
+
+
+def _too_many_transitions(n_kept: int, rows_done: int, n_rows: int, mean_width: np.ndarray, step: np.ndarray) -> None:
+    width = np.median(mean_width[:rows_done], axis=0) / step
+    raise ImdpError(
+        f"the abstraction would have more than {MAX_TRANSITIONS:,} transitions ({n_kept:,} after {rows_done:,} of "
+        f"{n_rows:,} rows, {n_kept / max(rows_done, 1):,.0f} per row), more than Storm can hold in memory. The "
+        f"posterior mean boxes span a median of {np.array2string(width, precision=2)} grid cells per dimension: "
+        "tighten the bounds (a tighter network relaxation, e.g. on sub-boxes of each cell), or raise "
+        "[abstraction] truncation, or use a coarser grid"
+    )
+
+
+def _join_and_clear(part: list[np.ndarray]) -> np.ndarray:
+    """np.concatenate(part), emptying the list so that its pieces are freed right away."""
+    out = np.concatenate(part)
+    part.clear()
+    return out
 
 
 def _chunk_bounds(lens: np.ndarray, per_pair: int, budget: int) -> np.ndarray:

@@ -29,6 +29,7 @@ from dkl2prism.spec.dfa import DFA
 
 ACCEPT, REJECT, OUTSIDE, TRUNCATED = 0, 1, 2, 3
 N_SINKS = 4
+MERGE_CHUNK_ENTRIES = 1 << 22  # product entries sorted and merged at once (bounds the temporaries)
 SINK_NAMES = ("accept", "reject", "outside", "truncated")
 
 
@@ -118,6 +119,50 @@ def _ranges(starts: np.ndarray, counts: np.ndarray) -> np.ndarray:
     return np.repeat(starts - offsets, counts) + np.arange(total, dtype=np.int64)
 
 
+def _merge_rows(
+    imdp: IMDP, rows: np.ndarray, tgt: np.ndarray, n_states: int
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """CSR (row_ptr, col, lo, hi) of the product: the four sinks' self-loops [1, 1], then product row i =
+    IMDP row ``rows[i]`` with its entries sent to ``tgt`` (aligned with the IMDP entries of those rows),
+    sorted by column, entries that reached the same sink merged into [Σ lo, min(1, Σ hi)].
+
+    Done in chunks of rows (at most MERGE_CHUNK_ENTRIES entries each) so that the sort keys, permutations
+    and gathered intervals exist for one chunk at a time: on a 20 M-entry product the one-shot version held
+    ≈ 100 bytes per entry of temporaries on top of the IMDP and the result."""
+    counts = imdp.row_ptr[rows + 1] - imdp.row_ptr[rows]
+    first_entry = np.concatenate([[0], np.cumsum(counts)]).astype(np.int64)  # of each row, into tgt
+    merged_counts = [np.ones(N_SINKS, dtype=np.int64)]
+    col_parts, lo_parts, hi_parts = [np.arange(N_SINKS, dtype=np.int64)], [np.ones(N_SINKS)], [np.ones(N_SINKS)]
+    r0 = 0
+    while r0 < rows.size:
+        r1 = int(np.searchsorted(first_entry, first_entry[r0] + MERGE_CHUNK_ENTRIES, side="right")) - 1
+        r1 = min(rows.size, max(r1, r0 + 1))
+        e0, e1 = int(first_entry[r0]), int(first_entry[r1])
+        local_row = np.repeat(np.arange(r1 - r0, dtype=np.int64), counts[r0:r1])
+        src = _ranges(imdp.row_ptr[rows[r0:r1]], counts[r0:r1])
+        t = tgt[e0:e1]
+        # sort each row's entries by column: rows are already in order, so sort by (row, column)
+        order = np.argsort(local_row * n_states + t, kind="stable")
+        t_sorted, row_sorted = t[order], local_row[order]
+        first = np.ones(order.size, dtype=bool)
+        first[1:] = (t_sorted[1:] != t_sorted[:-1]) | (row_sorted[1:] != row_sorted[:-1])
+        starts = np.flatnonzero(first)
+        src_sorted = src[order]
+        col_parts.append(t_sorted[starts])
+        lo_parts.append(np.minimum(np.add.reduceat(imdp.lo[src_sorted], starts), 1.0))
+        hi_parts.append(np.minimum(np.add.reduceat(imdp.hi[src_sorted], starts), 1.0))
+        merged_counts.append(np.bincount(row_sorted[starts], minlength=r1 - r0))
+        r0 = r1
+    row_ptr = np.concatenate([[0], np.cumsum(np.concatenate(merged_counts))]).astype(np.int64)
+    # one output array at a time, each part list freed as soon as it is joined
+    col = np.concatenate(col_parts)
+    del col_parts
+    lo = np.concatenate(lo_parts)
+    del lo_parts
+    hi = np.concatenate(hi_parts)
+    return row_ptr, col, lo, hi
+
+
 def build_product(imdp: IMDP, dfa: DFA) -> Product:
     """Build the reachable part of IMDP × DFA (see the module docstring for the semantics)."""
     n_dfa = dfa.n_states
@@ -154,8 +199,7 @@ def build_product(imdp: IMDP, dfa: DFA) -> Product:
 
     pair_codes: list[np.ndarray] = []
     pair_rows: list[np.ndarray] = []  # IMDP rows of the product rows, in product-row order
-    entry_src: list[np.ndarray] = []  # IMDP entries of the product entries
-    entry_tgt: list[np.ndarray] = []
+    entry_tgt: list[np.ndarray] = []  # product target of each IMDP entry of those rows, in the same order
     while frontier.size:
         q, s = frontier // n_dfa, frontier % n_dfa
         row_count = imdp.row_group[q + 1] - imdp.row_group[q]
@@ -164,17 +208,18 @@ def build_product(imdp: IMDP, dfa: DFA) -> Product:
         entries = _ranges(imdp.row_ptr[rows], entry_count)
         dfa_of_entry = np.repeat(np.repeat(s, row_count), entry_count)
         q_next = imdp.col[entries]
+        del entries
         target, new = resolve(q_next, delta_flat[dfa_of_entry * n_letters + letters[q_next]])
+        del q_next, dfa_of_entry
         pair_codes.append(frontier)
         pair_rows.append(rows)
-        entry_src.append(entries)
         entry_tgt.append(target)
         frontier = new
 
     codes = np.concatenate(pair_codes) if pair_codes else np.zeros(0, dtype=np.int64)
     rows = np.concatenate(pair_rows) if pair_rows else np.zeros(0, dtype=np.int64)
-    src = np.concatenate(entry_src) if entry_src else np.zeros(0, dtype=np.int64)
     tgt = np.concatenate(entry_tgt) if entry_tgt else np.zeros(0, dtype=np.int64)
+    del pair_codes, pair_rows, entry_tgt
     n_states = N_SINKS + codes.size  # codes are in product-index order: frontiers are numbered consecutively
     q_of_pair = codes // n_dfa
 
@@ -183,27 +228,8 @@ def build_product(imdp: IMDP, dfa: DFA) -> Product:
         [np.arange(N_SINKS + 1), N_SINKS + np.cumsum(imdp.row_group[q_of_pair + 1] - imdp.row_group[q_of_pair])]
     ).astype(np.int64)
     row_action = np.concatenate([np.full(N_SINKS, SINK_ACTION), imdp.row_action[rows]]).astype(np.int64)
-    n_rows = row_action.size
-    entry_row = np.concatenate(
-        [np.arange(N_SINKS), N_SINKS + np.repeat(np.arange(rows.size), imdp.row_ptr[rows + 1] - imdp.row_ptr[rows])]
-    ).astype(np.int64)
-    entry_col = np.concatenate([np.arange(N_SINKS), tgt]).astype(np.int64)
-    entry_lo = np.concatenate([np.ones(N_SINKS), imdp.lo[src]])
-    entry_hi = np.concatenate([np.ones(N_SINKS), imdp.hi[src]])
-
-    # sort each row's entries by column and merge the ones that reached the same sink
-    key = entry_row * n_states + entry_col
-    order = np.argsort(key, kind="stable")
-    key = key[order]
-    first = np.ones(key.size, dtype=bool)
-    first[1:] = key[1:] != key[:-1]
-    starts = np.flatnonzero(first)
-    lo = np.minimum(np.add.reduceat(entry_lo[order], starts), 1.0)
-    hi = np.minimum(np.add.reduceat(entry_hi[order], starts), 1.0)
-    merged_row = entry_row[order][starts]
-    col = entry_col[order][starts]
-    row_ptr = np.zeros(n_rows + 1, dtype=np.int64)
-    row_ptr[1:] = np.cumsum(np.bincount(merged_row, minlength=n_rows))
+    row_ptr, col, lo, hi = _merge_rows(imdp, rows, tgt, int(n_states))
+    del tgt
 
     return Product(
         n_states=int(n_states),

@@ -23,13 +23,22 @@ from dkl2prism.errors import ImdpError
 
 
 class SparseIntervalModel(Protocol):
-    n_states: int
-    row_group: np.ndarray
-    row_action: np.ndarray
-    row_ptr: np.ndarray
-    col: np.ndarray
-    lo: np.ndarray
-    hi: np.ndarray
+    """Read-only view of the CSR arrays (an IMDP, a Product, or any object with these attributes)."""
+
+    @property
+    def n_states(self) -> int: ...
+    @property
+    def row_group(self) -> np.ndarray: ...
+    @property
+    def row_action(self) -> np.ndarray: ...
+    @property
+    def row_ptr(self) -> np.ndarray: ...
+    @property
+    def col(self) -> np.ndarray: ...
+    @property
+    def lo(self) -> np.ndarray: ...
+    @property
+    def hi(self) -> np.ndarray: ...
 
 
 @dataclass(frozen=True)
@@ -101,3 +110,151 @@ def reachability(
         hit = np.flatnonzero(good)[::-1]
         rows[row_state[hit]] = hit
     return ReferenceResult(values=values, rows=rows, iterations=iterations)
+
+
+# -- certified lower bounds by policy iteration ----------------------------------------------------------
+
+CERTIFY_MAX_STATES = 200_000  # sparse direct solves: meant for the small products where value iteration crawls
+_EPS = float(np.finfo(np.float64).eps)
+_PAD_ELEMENTS = 1 << 22  # (rows × longest row) elements per chunk of the padded greedy
+
+
+@dataclass(frozen=True)
+class CertifiedResult:
+    """A true lower bound of min over nature of P(F target) per state of an interval DTMC (see
+    :func:`certified_min_reachability`); ``certified`` False means the check failed and ``values`` is the
+    trivial bound (1 on the target, 0 elsewhere)."""
+
+    values: np.ndarray  # (n_states,)
+    certified: bool
+    iterations: int  # policy-iteration rounds for the values
+    max_expected_steps: float  # max of w, the shift's scale
+    shift: float  # η
+
+
+def greedy_distribution(model: SparseIntervalModel, values: np.ndarray, nature: Literal["min", "max"]) -> np.ndarray:
+    """(nnz,) nature's best distribution per row (O-maximisation, module docstring), computed on a padded
+    (rows × longest row) layout so that every sum runs inside one row: its rounding error is then bounded by
+    the row's own length and slack (see :func:`_greedy_error`), not by the size of the model."""
+    row_ptr = np.asarray(model.row_ptr, dtype=np.int64)
+    lengths = np.diff(row_ptr)
+    n_rows = lengths.size
+    p = np.empty(model.col.shape[0], dtype=np.float64)
+    width = int(lengths.max(initial=1))
+    step = max(1, _PAD_ELEMENTS // width)
+    for r0 in range(0, n_rows, step):  # loop over chunks of rows
+        r1 = min(n_rows, r0 + step)
+        e0, e1 = int(row_ptr[r0]), int(row_ptr[r1])
+        rows = np.repeat(np.arange(r1 - r0), lengths[r0:r1])
+        pos = np.arange(e0, e1) - np.repeat(row_ptr[r0:r1], lengths[r0:r1])
+        key = np.full((r1 - r0, width), np.inf)  # padding sorts last and carries no mass
+        v = values[model.col[e0:e1]]
+        key[rows, pos] = v if nature == "min" else -v
+        slack = np.zeros((r1 - r0, width))
+        slack[rows, pos] = model.hi[e0:e1] - model.lo[e0:e1]
+        lo = np.zeros((r1 - r0, width))
+        lo[rows, pos] = model.lo[e0:e1]
+        order = np.argsort(key, axis=1, kind="stable")  # ties keep column order
+        s_sorted = np.take_along_axis(slack, order, axis=1)
+        before = np.cumsum(s_sorted, axis=1) - s_sorted  # slack of the earlier successors of the same row
+        remaining = 1.0 - lo.sum(axis=1, keepdims=True)
+        p_sorted = np.take_along_axis(lo, order, axis=1) + np.clip(remaining - before, 0.0, s_sorted)
+        out = np.empty_like(p_sorted)
+        np.put_along_axis(out, order, p_sorted, axis=1)
+        p[e0:e1] = out[rows, pos]
+    return p
+
+
+def _greedy_error(model: SparseIntervalModel, values: np.ndarray) -> np.ndarray:
+    """(rows,) a bound on |computed Σ p v − exact min (or max) Σ p v| for values in [0, 1].
+
+    With L entries, slack sum S and ε the machine epsilon: 1 − Σ lo carries ≤ L ε, each prefix sum of slacks
+    ≤ L ε S, the clip is 1-Lipschitz, so each p_j is off by ≤ ε (L + 2 + L S); the dot product with v adds
+    ≤ (L + 2) ε (1 + L (…)) max v. Four times (L + 2)(L + 2 + L S) ε max v covers both with room to spare."""
+    row_ptr = np.asarray(model.row_ptr, dtype=np.int64)
+    lengths = np.diff(row_ptr).astype(np.float64)
+    starts = row_ptr[:-1]
+    slack_sum = np.add.reduceat(model.hi - model.lo, starts)
+    top = np.maximum.reduceat(values[model.col], starts)
+    return 4.0 * _EPS * (lengths + 2) * (lengths + 2 + lengths * slack_sum) * top
+
+
+def certified_min_reachability(
+    model: SparseIntervalModel,
+    target: np.ndarray,
+    shift: float = 1e-9,
+    max_iter: int = 100,
+) -> CertifiedResult:
+    """A certified lower bound of min over nature of P(F target) for an interval DTMC (one row per state,
+    every lower bound > 0), computed by nature's policy iteration instead of value iteration.
+
+    1. Q = states that can reach the target in the graph (the same graph for every resolution, as every
+       lower bound is positive), minus the target. On Q the min-Bellman operator F (v = 1 on the target, 0
+       off Q) has a unique fixed point, the value: from every state of Q every resolution leaves Q within
+       |Q| steps with probability ≥ (smallest lower bound)^|Q| > 0, so F^|Q| is a sup-norm contraction.
+    2. Policy iteration: v solves v = P v for nature's greedy P of the previous v, until P repeats.
+    3. w = robust maximal expected number of steps in Q (w = 1 + max_P P w, policy iteration as well).
+    4. v' = max(v − η w, 0) on Q. For any distribution P, P v' ≥ P v − η P w ≥ F(v) − η (w − 1), so
+       F(v') ≥ v' + η − |F(v) − v|: it holds when η exceeds the solver's residual. It is CHECKED in float
+       with the rounding bound of :func:`_greedy_error`; where it holds, v' ≤ F(v') and the monotonicity and
+       uniqueness of step 1 give v' ≤ F^k(v') → value, i.e. v' is a true lower bound. Where v' = 0 there is
+       nothing to check (F ≥ 0).
+    If the check fails anywhere, the result is the trivial bound with ``certified`` False.
+    """
+    n = int(model.row_group.shape[0] - 1)
+    if not np.array_equal(np.asarray(model.row_group), np.arange(n + 1)):
+        raise ImdpError("certified_min_reachability needs an interval DTMC (exactly one row per state)")
+    if np.any(np.asarray(model.lo) <= 0):
+        raise ImdpError("certified_min_reachability needs every lower bound > 0 (a graph-preserving model)")
+    if n > CERTIFY_MAX_STATES:
+        raise ImdpError(f"certified_min_reachability: {n} states is more than the direct solver is meant for "
+                        f"({CERTIFY_MAX_STATES}); use Storm's value iteration")
+    import scipy.sparse as sp
+    from scipy.sparse.linalg import spsolve
+
+    is_target = np.zeros(n, dtype=bool)
+    is_target[np.asarray(target, dtype=np.int64)] = True
+    entry_row = np.repeat(np.arange(n, dtype=np.int64), np.diff(model.row_ptr))
+    edges = sp.csr_matrix((np.ones(entry_row.size), (entry_row, model.col)), shape=(n, n))
+    reach = is_target.copy()
+    frontier = is_target.copy()
+    while frontier.any():  # backward breadth-first search, one frontier at a time
+        pred = (edges @ frontier.astype(np.float64)) > 0
+        frontier = pred & ~reach
+        reach |= pred
+    in_q = reach & ~is_target
+    q = np.flatnonzero(in_q)
+    base = is_target.astype(np.float64)
+    if q.size == 0:
+        return CertifiedResult(base, True, 0, 0.0, float(shift))
+
+    def solve(p: np.ndarray, rhs: np.ndarray) -> np.ndarray:
+        m = sp.csr_matrix((p, (entry_row, model.col)), shape=(n, n))[q][:, q]
+        return np.asarray(spsolve((sp.identity(q.size, format="csc") - m).tocsc(), rhs), dtype=np.float64)
+
+    def policy_iteration(values: np.ndarray, nature: Literal["min", "max"], reward: str) -> tuple[np.ndarray, int]:
+        previous = None
+        for it in range(1, max_iter + 1):
+            p = greedy_distribution(model, values, nature)
+            if previous is not None and np.array_equal(p, previous):
+                return values, it
+            rhs: np.ndarray = (
+                np.bincount(entry_row, weights=p * is_target[model.col], minlength=n)[q]
+                if reward == "target" else np.ones(q.size)
+            )
+            new = base.copy() if reward == "target" else np.zeros(n)
+            new[q] = solve(p, rhs)
+            values, previous = new, p
+        return values, max_iter
+
+    v, iterations = policy_iteration(base.copy(), "min", "target")
+    w, _ = policy_iteration(np.zeros(n), "max", "steps")
+    w = np.maximum(w, 0.0)
+    candidate = base.copy()
+    candidate[q] = np.clip(v[q] - shift * w[q], 0.0, 1.0)
+    p = greedy_distribution(model, candidate, "min")
+    image = np.bincount(entry_row, weights=p * candidate[model.col], minlength=n)
+    ok = (candidate == 0) | (image - _greedy_error(model, candidate) >= candidate)
+    if not ok[q].all():
+        return CertifiedResult(base, False, iterations, float(w.max()), float(shift))
+    return CertifiedResult(candidate, True, iterations, float(w.max()), float(shift))

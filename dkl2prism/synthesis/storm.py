@@ -39,6 +39,10 @@ from dkl2prism.spec.dfa import ltlf_to_dfa
 from dkl2prism.spec.product import Product, build_product
 
 DEFAULT_PRECISION = 1e-6
+BUILD_CHUNK_ENTRIES = 1 << 20  # entries handed to Storm's matrix builder per call (bounds the Python temporaries)
+# p̌ and p̂ by certified policy iteration (sparse direct solves) up to these sizes, Storm's iteration above
+CERTIFY_MAX_STATES = 20_000
+CERTIFY_MAX_TRANSITIONS = 2_000_000
 LUMP_EPSILON = 1e-12  # δ of the lumped edge: the mass the adversary must then send to "truncated" each step
 
 Progress = Callable[[str], None]
@@ -177,11 +181,13 @@ def build_storm_model(
 ) -> Any:
     """A Storm interval MDP (``SparseMdp[Interval]``) from CSR arrays.
 
-    ``"memory"``: Storm's ``SparseMatrixBuilder`` fed in one ``add_next_values`` call; it needs one pycarl
-    ``Interval`` object per entry, created in Python (≈1–3 µs each, the dominant cost; stormpy 2.0 has no
-    array constructor). ``"umb"``: the same arrays written as raw binary into a UMB archive (Storm's binary
-    model format: CSR arrays of uint64, (lo, hi) float64 pairs, bit-packed labels) in a private temporary
-    directory and read by Storm's C++ importer; no per-entry Python work (≈10× faster on large models).
+    ``"memory"``: Storm's ``SparseMatrixBuilder`` fed by ``add_next_values`` in chunks of whole row groups
+    (at most BUILD_CHUNK_ENTRIES entries each); it needs one pycarl ``Interval`` object per entry, created
+    in Python (≈1–2 µs and ≈300 bytes each, the dominant cost; stormpy 2.0 has no array constructor), so
+    the chunks keep those temporaries to a few hundred MB whatever the model's size. ``"umb"``: the same
+    arrays written as raw binary into a UMB archive (Storm's binary model format: CSR arrays of uint64,
+    (lo, hi) float64 pairs, bit-packed labels) in a private temporary directory and read by Storm's C++
+    importer; no per-entry Python work (≈10× faster on large models).
     The label "init" gives the initial states.
     """
     if builder == "umb":
@@ -193,8 +199,6 @@ def build_storm_model(
     interval = stormpy.Interval
     n_states = int(row_group.shape[0] - 1)
     n_rows = int(row_ptr.shape[0] - 1)
-    entry_row = np.repeat(np.arange(n_rows, dtype=np.int64), np.diff(row_ptr))
-    values = np.frompyfunc(interval, 2, 1)(lo, hi).tolist()  # one Interval per entry: the dominant cost
     matrix_builder = st.SparseMatrixBuilder[interval](
         rows=n_rows,
         columns=n_states,
@@ -203,14 +207,43 @@ def build_storm_model(
         has_custom_row_grouping=True,
         row_groups=n_states,
     )
-    matrix_builder.add_next_values(entry_row.tolist(), col.tolist(), values, row_group[:-1].tolist())
+    # Fed in chunks of whole row groups: one pycarl Interval costs ≈ 300 bytes of Python heap and one listed
+    # int ≈ 40, so feeding all 20 M entries of a refined product at once held ≈ 8 GB of temporaries; per
+    # chunk they are ≈ BUILD_CHUNK_ENTRIES × 400 bytes and freed before the next one.
+    for s0, s1 in _state_chunks(row_group, row_ptr, BUILD_CHUNK_ENTRIES):
+        r0, r1 = int(row_group[s0]), int(row_group[s1])
+        e0, e1 = int(row_ptr[r0]), int(row_ptr[r1])
+        entry_row = np.repeat(np.arange(r0, r1, dtype=np.int64), np.diff(row_ptr[r0 : r1 + 1]))
+        values = list(map(interval, lo[e0:e1].tolist(), hi[e0:e1].tolist()))  # the dominant cost
+        matrix_builder.add_next_values(entry_row.tolist(), col[e0:e1].tolist(), values, row_group[s0:s1].tolist())
+        del values, entry_row
     matrix = matrix_builder.build(n_rows, n_states, n_states)
+    del matrix_builder
     labeling = st.StateLabeling(n_states)
     for name, states in labels.items():
         labeling.add_label(name)
         labeling.set_states(name, st.BitVector(n_states, np.asarray(states, dtype=np.int64).tolist()))
     components = st.SparseModelComponents[interval](transition_matrix=matrix, state_labeling=labeling)
-    return st.SparseMdp[interval](components)
+    del matrix  # the components hold their own copy, and the model another: free each as soon as it is copied
+    model = st.SparseMdp[interval](components)
+    del components
+    return model
+
+
+def _state_chunks(row_group: np.ndarray, row_ptr: np.ndarray, max_entries: int) -> list[tuple[int, int]]:
+    """Consecutive state ranges [s0, s1) covering all states, each with at most ``max_entries`` entries
+    (or a single state, if that one state has more)."""
+    n_states = int(row_group.shape[0] - 1)
+    if n_states == 0:
+        return []
+    entries_before = np.asarray(row_ptr, dtype=np.int64)[np.asarray(row_group, dtype=np.int64)]  # (S+1,)
+    bounds = [0]
+    while bounds[-1] < n_states:
+        s0 = bounds[-1]
+        # the last state boundary within max_entries of s0's first entry, at least one state further
+        s1 = int(np.searchsorted(entries_before, entries_before[s0] + max_entries, side="right")) - 1
+        bounds.append(min(n_states, max(s1, s0 + 1)))
+    return list(zip(bounds[:-1], bounds[1:]))
 
 
 def _bit_vector(n: int, states: np.ndarray) -> bytes:
@@ -397,12 +430,46 @@ def evaluate_strategy(
     """(p̌, p̂) per product state of a fixed memoryless strategy (action per state), as in :func:`synthesize`."""
     _check_precision(precision)
     product, _ = lump_zero_lower_bounds(product)
+    rows = _strategy_rows(product, strategy)
+    certified = _certified_bounds(product, rows, lambda _msg: None) if product.n_states <= CERTIFY_MAX_STATES else None
+    if certified is not None:
+        return certified[0], certified[1]
     labels = _labels(product)
-    model = _induced(product, _strategy_rows(product, strategy), labels, builder)
+    model = _induced(product, rows, labels, builder)
     env = _environment(precision)
     p_lo = np.asarray(_check(model, 'Pmin=? [F "accept"]', "MINIMIZE", env).get_value_vector())
     p_fail = np.asarray(_check(model, 'Pmin=? [F "fail"]', "MINIMIZE", env).get_value_vector())
     return p_lo, 1.0 - p_fail
+
+
+def _certified_bounds(product: Product, rows: np.ndarray, say: Progress) -> tuple[np.ndarray, np.ndarray, float] | None:
+    """(p̌, p̂, time after p̌) of the strategy ``rows`` by policy iteration with a certificate
+    (:func:`~dkl2prism.synthesis.reference.certified_min_reachability`), or None where a certificate fails
+    (then Storm's value iteration is used). On the small refined 2D products Storm's iteration from below
+    crawls through cycles the adversary keeps mass in (≈ 70 s, and still up to 8e-3 below the value); policy
+    iteration solves them in < 1 s, and the certificate makes the result a true lower bound."""
+    from dkl2prism.synthesis.reference import certified_min_reachability
+
+    counts = product.row_ptr[rows + 1] - product.row_ptr[rows]
+    if int(counts.sum()) > CERTIFY_MAX_TRANSITIONS:
+        return None
+    offsets = np.cumsum(counts) - counts
+    entries = np.repeat(product.row_ptr[rows] - offsets, counts) + np.arange(int(counts.sum()), dtype=np.int64)
+    induced = IMDP(
+        n_states=product.n_states, action_names=product.action_names,
+        row_group=np.arange(product.n_states + 1, dtype=np.int64), row_action=product.row_action[rows],
+        row_ptr=np.concatenate([[0], np.cumsum(counts)]).astype(np.int64), col=product.col[entries],
+        lo=product.lo[entries], hi=product.hi[entries], propositions=(), labels=(), n_cells=0, check=False,
+    )
+    say("p_lo: strategy fixed, intervals minimise P(F accept) (policy iteration, certified)")
+    lower = certified_min_reachability(induced, np.array([product.accept]))
+    t3 = time.perf_counter()
+    say("p_hi: strategy fixed, 1 - min P(F fail) (policy iteration, certified)")
+    fail = certified_min_reachability(induced, np.sort(product.fail_states))
+    if not (lower.certified and fail.certified):
+        say("certificate failed: falling back to Storm's value iteration")
+        return None
+    return lower.values, 1.0 - fail.values, t3
 
 
 def _check_precision(precision: float) -> None:
@@ -445,13 +512,17 @@ def synthesize(
     rows = _scheduler_rows(result.get_scheduler(), product.row_group)
     strategy = product.row_action[rows].copy()
     t2 = time.perf_counter()
-    say("p_lo: strategy fixed, intervals minimise P(F accept)")
-    # the strategy's interval DTMC, made by Storm itself (keeps state indices; ~50x faster than rebuilding)
-    induced = model.apply_scheduler(result.get_scheduler().to_value_type(_stormpy().Interval), False)
-    p_lo = np.asarray(_check(induced, 'Pmin=? [F "accept"]', "MINIMIZE", env).get_value_vector())
-    t3 = time.perf_counter()
-    say("p_hi: strategy fixed, 1 - min P(F fail)")
-    p_hi = 1.0 - np.asarray(_check(induced, 'Pmin=? [F "fail"]', "MINIMIZE", env).get_value_vector())
+    certified = _certified_bounds(product, rows, say) if product.n_states <= CERTIFY_MAX_STATES else None
+    if certified is not None:
+        p_lo, p_hi, t3 = certified[0], certified[1], certified[2]
+    else:
+        say("p_lo: strategy fixed, intervals minimise P(F accept)")
+        # the strategy's interval DTMC, made by Storm itself (keeps state indices; ~50x faster than rebuilding)
+        induced = model.apply_scheduler(result.get_scheduler().to_value_type(_stormpy().Interval), False)
+        p_lo = np.asarray(_check(induced, 'Pmin=? [F "accept"]', "MINIMIZE", env).get_value_vector())
+        t3 = time.perf_counter()
+        say("p_hi: strategy fixed, 1 - min P(F fail)")
+        p_hi = 1.0 - np.asarray(_check(induced, 'Pmin=? [F "fail"]', "MINIMIZE", env).get_value_vector())
     t4 = time.perf_counter()
     if np.any(p_lo > p_hi + precision):
         s = int(np.argmax(p_lo - p_hi))
