@@ -209,8 +209,10 @@ def certified_min_reachability(
     if n > CERTIFY_MAX_STATES:
         raise ImdpError(f"certified_min_reachability: {n} states is more than the direct solver is meant for "
                         f"({CERTIFY_MAX_STATES}); use Storm's value iteration")
+    import warnings
+
     import scipy.sparse as sp
-    from scipy.sparse.linalg import spsolve
+    from scipy.sparse.linalg import MatrixRankWarning, spsolve
 
     is_target = np.zeros(n, dtype=bool)
     is_target[np.asarray(target, dtype=np.int64)] = True
@@ -230,7 +232,12 @@ def certified_min_reachability(
 
     def solve(p: np.ndarray, rhs: np.ndarray) -> np.ndarray:
         m = sp.csr_matrix((p, (entry_row, model.col)), shape=(n, n))[q][:, q]
-        return np.asarray(spsolve((sp.identity(q.size, format="csc") - m).tocsc(), rhs), dtype=np.float64)
+        # A numerically singular system (lower bounds near underflow) gives NaN or garbage here; either way
+        # the certificate below refuses what it cannot verify, so the solver's warning is not the user's news.
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", MatrixRankWarning)
+            x = spsolve((sp.identity(q.size, format="csc") - m).tocsc(), rhs)
+        return np.asarray(x, dtype=np.float64)
 
     def policy_iteration(values: np.ndarray, nature: Literal["min", "max"], reward: str) -> tuple[np.ndarray, int]:
         previous = None
