@@ -30,7 +30,7 @@ EXPERIMENTS = {
     "dubins-gp": ("dubins_phi1", "gp", 2, 10_000),
     "dubins-f-dkl": ("dubins_phi1", "f-dkl", 2, 10_000),
     "dubins-s-dkl": ("dubins_phi1", "s-dkl", 2, 9_200),
-    "sys5d-s-dkl": ("sys5d_phi1", "s-dkl", 2, 10_000),
+    "sys5d-s-dkl": ("sys5d_phi1", "s-dkl", 2, 6_000),
 }
 
 

@@ -21,6 +21,8 @@ import numpy as np
 from dkl2prism.errors import ConfigError
 from dkl2prism.systems import Box, System, load_system
 
+MAX_RELAX_SUBBOXES = 4096  # prod(abstraction.relax_split): CROWN passes per cell
+
 MODEL_KINDS = ("gp", "nngp", "nngp-l", "f-dkl", "f-dkl-l", "s-dkl", "s-dkl-l")
 
 
@@ -50,6 +52,35 @@ class ModelConfig:
 class AbstractionConfig:
     grid_step: tuple[float, ...] | None = None  # defaults to the system's grid step
     truncation: float = 1e-9  # successors whose upper bound is below this are lumped (soundness.md §2)
+    # Sub-boxes per dimension on which each cell's network relaxation is also computed, for a tighter
+    # output box (hull of theirs ∩ the cell's; bounds/crown.py: relax_network_split). None = one box per
+    # cell. Costs prod(relax_split) CROWN passes per cell; refined cells are split the same way.
+    relax_split: tuple[int, ...] | None = None
+
+    def __post_init__(self) -> None:
+        if self.relax_split is not None:
+            k = self.relax_split
+            if not k or any(isinstance(v, bool) or not isinstance(v, int) or v < 1 for v in k):
+                raise ConfigError(
+                    f"abstraction.relax_split must be a list of positive integers (sub-boxes per dimension), "
+                    f"got {list(k)!r}"
+                )
+            if int(np.prod(k)) > MAX_RELAX_SUBBOXES:
+                raise ConfigError(
+                    f"abstraction.relax_split = {list(k)} asks for {int(np.prod(k))} CROWN passes per cell; "
+                    f"at most {MAX_RELAX_SUBBOXES} are allowed (split only the dimensions that widen the output box)"
+                )
+
+    def relax_pieces(self, dim: int) -> tuple[int, ...]:
+        """Sub-boxes per dimension for the network relaxation of a cell (all 1 without relax_split)."""
+        if self.relax_split is None:
+            return (1,) * dim
+        if len(self.relax_split) != dim:
+            raise ConfigError(
+                f"abstraction.relax_split has {len(self.relax_split)} entries, X has dimension {dim}; "
+                "give one number of sub-boxes per dimension"
+            )
+        return tuple(self.relax_split)
 
 
 @dataclass(frozen=True)
@@ -322,6 +353,7 @@ def task_from_dict(raw: dict[str, Any], path: Path) -> Task:
     if not isinstance(raw["system"], str) and data.file is None:
         raise ConfigError(f"{path}: a system given by numbers needs data.file (there is no simulator)")
     abstraction = build_dataclass(AbstractionConfig, raw.get("abstraction", {}), "abstraction")
+    abstraction.relax_pieces(system.dim)  # checks relax_split's length against X's dimension
     synthesis = build_dataclass(SynthesisConfig, raw.get("synthesis", {}), "synthesis")
     if not 0 < synthesis.threshold <= 1:
         raise ConfigError(f"synthesis.threshold must be in (0, 1], got {synthesis.threshold}")

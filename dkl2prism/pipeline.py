@@ -91,15 +91,21 @@ def learn(task: Task, data: Dataset, rep: Reporter) -> Any:
     return train_model(task.model, task.system, d_a, d_pred, d_hold, task.seed, progress=rep.progress("learn"))
 
 
-def relax(model: Any, partition: Partition, progress: Any = None) -> tuple[Any, ...] | None:
-    """CROWN linear relaxation of each action's network over every cell (None for the plain GP)."""
-    from dkl2prism.bounds import relax_network
+def relax(model: Any, partition: Partition, progress: Any = None,
+          pieces: tuple[int, ...] | None = None) -> tuple[Any, ...] | None:
+    """CROWN linear relaxation of each action's network over every cell (None for the plain GP).
+
+    ``pieces`` (the task's abstraction.relax_split; None = one box per cell): the output box of each cell
+    is also bounded on pieces[d] equal sub-boxes per dimension d and tightened to their hull
+    (bounds/crown.py: relax_network_split); the linear bounds stay the whole cell's."""
+    from dkl2prism.bounds.crown import relax_network_split
 
     if all(ap.network is None for ap in model.actions):
         return None
+    split = (1,) * partition.dim if pieces is None else tuple(pieces)
     out = []
     for a, ap in enumerate(model.actions):
-        out.append(relax_network(ap.network, partition.lower, partition.upper))
+        out.append(relax_network_split(ap.network, partition.lower, partition.upper, split))
         if progress is not None:
             progress(f"{a + 1}/{len(model.actions)} actions")
     return tuple(out)

@@ -195,20 +195,30 @@ def relaxation_split_dims(round_: Any, cells: np.ndarray) -> np.ndarray:
     return np.argmin(cost, axis=1)
 
 
-def child_relaxation(parent_relax: Any, ap: Any, parent: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> Any:
+def child_relaxation(parent_relax: Any, ap: Any, parent: np.ndarray, lo: np.ndarray, hi: np.ndarray,
+                     pieces: tuple[int, ...] | None = None) -> Any:
     """The relaxation of ``ap``'s network on the child boxes [lo, hi] inside cells ``parent``: a fresh CROWN
     pass on the children, its output box intersected with the parent's lines over the child (both hold).
 
     Why not the parent's lines alone: they carry the slack of the parent's unstable ReLUs, which does not
     shrink with the child (Dubins S-DKL, x1 output on an eighth of a cell: 0.055 wide from the parent's
-    lines, 0.020 fresh, 0.017 sampled). CROWN on 18,400 children takes about a second per action."""
-    from dkl2prism.bounds import relax_network
+    lines, 0.020 fresh, 0.017 sampled). CROWN on 18,400 children takes about a second per action.
 
-    return parent_relax.on_boxes(parent, lo, hi).tightened_with(relax_network(ap.network, lo, hi))
+    ``pieces`` (the task's abstraction.relax_split): the fresh pass bounds the child's output box on that
+    many sub-boxes per dimension too (relax_network_split), the same counts as for a whole cell. Measured on
+    sys5d (400 cells relaxed with 2×2×2 sub-boxes in x3..x5, halved along x3; median x1 output width):
+    inherited 0.505, fresh one box 0.504, fresh 1×1×1×2×2 0.459, fresh 1×1×2×2×2 0.419 (sampled ≈ 0.15);
+    halved along x1: 0.505 / 0.505 / – / 0.427. Fewer sub-boxes for a smaller child lose most of the gain."""
+    from dkl2prism.bounds.crown import relax_network_split
+
+    split = (1,) * lo.shape[1] if pieces is None else tuple(pieces)
+    return parent_relax.on_boxes(parent, lo, hi).tightened_with(relax_network_split(ap.network, lo, hi, split))
 
 
-def bounds_for_refined(model: Any, prev: Any, plan: RefinementPlan) -> tuple[Any, Any]:
-    """Relaxations and posterior bounds on the refined partition, recomputing only the new cells."""
+def bounds_for_refined(model: Any, prev: Any, plan: RefinementPlan,
+                       pieces: tuple[int, ...] | None = None) -> tuple[Any, Any]:
+    """Relaxations and posterior bounds on the refined partition, recomputing only the new cells (their
+    relaxation on ``pieces`` sub-boxes per dimension, :func:`child_relaxation`)."""
     from dkl2prism.bounds.crown import LinearRelaxation
     from dkl2prism.bounds.kernel import action_posterior_bounds
     from dkl2prism.pipeline import CellBounds
@@ -222,7 +232,7 @@ def bounds_for_refined(model: Any, prev: Any, plan: RefinementPlan) -> tuple[Any
     relax_new = None
     if prev.relaxations is not None:
         kept_relax = tuple(r.on_boxes(plan.parent[kept], P.lower[kept], P.upper[kept]) for r in prev.relaxations)
-        relax_new = tuple(child_relaxation(r, ap, plan.parent[new], P.lower[new], P.upper[new])
+        relax_new = tuple(child_relaxation(r, ap, plan.parent[new], P.lower[new], P.upper[new], pieces)
                           for r, ap in zip(prev.relaxations, model.actions))
         relaxations = tuple(LinearRelaxation.concat([k, rn]) for k, rn in zip(kept_relax, relax_new))
     parts = []
@@ -262,14 +272,17 @@ def halves(P: Partition, cells: np.ndarray, dims: np.ndarray) -> tuple[np.ndarra
     return np.concatenate([cells, cells]), np.concatenate([lo, lo2]), np.concatenate([hi1, hi])
 
 
-def box_bounds(child_model: ChildModel, prev: Any, parent: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> Any:
-    """Posterior bounds over boxes inside cells ``parent`` of prev's partition (as for a refined cell)."""
+def box_bounds(child_model: ChildModel, prev: Any, parent: np.ndarray, lo: np.ndarray, hi: np.ndarray,
+               pieces: tuple[int, ...] | None = None) -> Any:
+    """Posterior bounds over boxes inside cells ``parent`` of prev's partition (as for a refined cell, with
+    the relaxation on ``pieces`` sub-boxes per dimension; the look-ahead passes none: one box each)."""
     from dkl2prism.bounds.kernel import action_posterior_bounds
     from dkl2prism.pipeline import CellBounds
 
     parts = []
     for a, ap in enumerate(child_model.model.actions):
-        r = None if prev.relaxations is None else child_relaxation(prev.relaxations[a], ap, parent, lo, hi)
+        r = None if prev.relaxations is None else child_relaxation(prev.relaxations[a], ap, parent, lo, hi,
+                                                                   pieces)
         parts.append(action_posterior_bounds(ap, lo, hi, relaxation=r))
     return CellBounds(
         mean_lo=np.stack([p.mean_lo for p in parts]), mean_hi=np.stack([p.mean_hi for p in parts]),

@@ -254,7 +254,9 @@ def _abstract_and_solve(task: Task, rd: Any, rep: Reporter, model: Any, partitio
 
     # relaxation + posterior bounds: computed for new cells only in a refinement round
     if parent is None:
-        relax_key = _hash("relax", part_key)
+        pieces = task.abstraction.relax_pieces(partition.dim)
+        # The split changes the output boxes; one box per cell keeps the key (and the caches) it had before.
+        relax_key = _hash("relax", part_key, *([list(pieces)] if any(k > 1 for k in pieces) else []))
         if all(ap.network is None for ap in model.actions):  # the plain GP: no network to relax
             relaxations = None
             timings["relaxation"] = 0.0
@@ -266,7 +268,7 @@ def _abstract_and_solve(task: Task, rd: Any, rep: Reporter, model: Any, partitio
         else:
             relaxations = timed("relaxation", f"CROWN relaxation of {len(model.actions)} networks over "
                                               f"{partition.n_cells} cells",
-                                lambda: pl.relax(model, partition, rep.progress("relaxation")))
+                                lambda: pl.relax(model, partition, rep.progress("relaxation"), pieces))
             rd.save_stage("relaxation", relax_key, *_relaxations_to_arrays(relaxations))
         cb_key = _hash("posterior", relax_key)
         if rd.has_stage("posterior", cb_key):
@@ -283,7 +285,8 @@ def _abstract_and_solve(task: Task, rd: Any, rep: Reporter, model: Any, partitio
 
         prev, plan = parent
         relaxations, cb = timed("posterior_bounds", f"bounds for {plan.n_new} new cells",
-                                lambda: bounds_for_refined(model, prev, plan))
+                                lambda: bounds_for_refined(model, prev, plan,
+                                                           task.abstraction.relax_pieces(partition.dim)))
         timings.setdefault("relaxation", 0.0)
     imdp_key = _hash("imdp", part_key, cb.mean_lo, cb.mean_hi, cb.var_lo, cb.var_hi,
                      dataclasses.asdict(task.abstraction), task.system.noise_var)

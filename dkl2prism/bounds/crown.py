@@ -442,3 +442,97 @@ def relax_network_autolirpa(
         raise ToolError(f"auto_LiRPA failed to bound the network ({type(exc).__name__}: {exc})") from exc
     c_lo, c_hi = concretize(A_lo, b_lo, A_hi, b_hi, lo_np, hi_np)
     return _widened(lo_np, hi_np, A_lo, b_lo, A_hi, b_hi, c_lo, c_hi, _magnitude(maps, lo_np, hi_np))
+
+
+# Boxes per call of relax_network in relax_network_split: sub-boxes, and whole boxes for the lines. Small
+# batches keep CROWN's (B, 64, 64) intermediates in cache and below glibc's mmap threshold: on sys5d
+# (1,500 cells, 1×1×2×2×2, one action, 2 cores) 2.0–2.2 s with 64 sub-boxes per call, 2.5 s with 256,
+# 5.3 s with 65,536 (user 2.1 s, sys 3.0 s: fresh pages for every 134 MB intermediate of a 4,096-box chunk).
+_SPLIT_CHUNK_SUBBOXES = 64
+_SPLIT_CHUNK_BOXES = 256
+
+
+def check_split_pieces(pieces: Sequence[int] | np.ndarray, d_in: int, where: str) -> np.ndarray:
+    """``pieces`` as a (d_in,) int64 array of positive counts, or ConfigError naming ``where``."""
+    # the elements as given (np.asarray would turn [True, 1] into integers)
+    values = (list(pieces) if isinstance(pieces, list | tuple) else list(pieces.reshape(-1))
+              if isinstance(pieces, np.ndarray) and pieces.ndim == 1 else None)
+    if values is None or len(values) != d_in:
+        raise ConfigError(
+            f"{where}: give one number of sub-boxes per input dimension ({d_in} entries), got {pieces!r}"
+        )
+    if not all(isinstance(v, int | np.integer) and not isinstance(v, bool | np.bool_) for v in values):
+        raise ConfigError(f"{where}: the numbers of sub-boxes must be integers, got {pieces!r}")
+    arr = np.asarray(values, dtype=np.int64)
+    if np.any(arr < 1):
+        raise ConfigError(f"{where}: the numbers of sub-boxes must be ≥ 1, got {arr.tolist()}")
+    return arr
+
+
+def split_boxes(lower: np.ndarray, upper: np.ndarray, pieces: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The grid of prod(pieces) sub-boxes of each box: arrays (N, P, d), sub-box p of box i in [lo[i, p], hi[i, p]].
+
+    Along dimension d the cut points are t_j = lower + (upper − lower)·(j / k_d), j = 0..k_d, with t_0 = lower
+    and t_k = upper set exactly and every t_j clipped to upper; sub-box j spans [t_j, t_{j+1}]. Neighbouring
+    sub-boxes share the very same float t_{j+1} (one expression), and the t_j are non-decreasing (float
+    multiplication and addition are monotone), so the sub-boxes cover the box with no gap, whatever the
+    rounding."""
+    N, d = lower.shape
+    grids = np.meshgrid(*[np.arange(int(k)) for k in pieces], indexing="ij")
+    idx = np.stack([g.reshape(-1) for g in grids], axis=1)  # (P, d) sub-box index per dimension
+    k = pieces.astype(np.float64)
+    width = (upper - lower)[:, None, :]
+
+    def cut(j: np.ndarray) -> np.ndarray:  # t_j for every box: (N, P, d)
+        t = np.minimum(lower[:, None, :] + width * (j / k)[None], upper[:, None, :])
+        t = np.where((j == 0)[None], lower[:, None, :], t)
+        return np.where((j == pieces)[None], upper[:, None, :], t)
+
+    return cut(idx), cut(idx + 1)
+
+
+def relax_network_split(
+    net: nn.Module,
+    lower: np.ndarray | torch.Tensor,
+    upper: np.ndarray | torch.Tensor,
+    pieces: Sequence[int] | np.ndarray,
+    lower_slope: str = "adaptive",
+) -> LinearRelaxation:
+    """:func:`relax_network` over each box, with an output box tightened by relaxing sub-boxes.
+
+    Each box is cut into pieces[d] equal parts along input dimension d (P = prod(pieces) sub-boxes,
+    :func:`split_boxes`). The result's linear bounds are the whole box's CROWN lines (valid on the box, so
+    refinement can restrict them to children with :meth:`LinearRelaxation.on_boxes`); its output box is
+
+        out_lo = max(out_lo(box), min_p out_lo(sub-box p)),   out_hi = min(out_hi(box), max_p out_hi(sub-box p)).
+
+    Sound: every x in the box lies in some sub-box p (the sub-boxes cover it), where
+    out_lo(p) <= g(x) <= out_hi(p); so the hull over p holds on the box, and so does its intersection with
+    the box's own output box. Tighter: a sub-box has fewer unstable ReLUs and narrower ones, and CROWN's
+    slack grows with the box's width (sys5d, cells ≈ 1.15 data standard deviations wide in x3..x5: median
+    output width in x1 1.12 for the cell, 0.51 with 2×2×2 sub-boxes in x3..x5, sampled range 0.16).
+    Cost: P CROWN passes per box. ``pieces`` all 1 returns :func:`relax_network`'s result unchanged.
+    """
+    maps = affine_chain(net)
+    d_in = int(maps[0][0].shape[1])
+    lo_np, hi_np = _check_boxes(lower, upper, d_in, "relax_network_split")
+    k = check_split_pieces(pieces, d_in, "relax_network_split")
+    P = int(np.prod(k))
+    N = lo_np.shape[0]
+    if P == 1 or N == 0:
+        return relax_network(net, lo_np, hi_np, lower_slope)
+    whole = LinearRelaxation.concat([relax_network(net, lo_np[s : s + _SPLIT_CHUNK_BOXES],
+                                                   hi_np[s : s + _SPLIT_CHUNK_BOXES], lower_slope)
+                                     for s in range(0, N, _SPLIT_CHUNK_BOXES)])
+    hull_lo = np.empty_like(whole.out_lo)
+    hull_hi = np.empty_like(whole.out_hi)
+    per_call = max(1, _SPLIT_CHUNK_SUBBOXES // P)  # boxes per call: their sub-boxes are one batch
+    for s in range(0, N, per_call):
+        e = min(N, s + per_call)
+        sub_lo, sub_hi = split_boxes(lo_np[s:e], hi_np[s:e], k)
+        r = relax_network(net, sub_lo.reshape(-1, d_in), sub_hi.reshape(-1, d_in), lower_slope)
+        hull_lo[s:e] = r.out_lo.reshape(e - s, P, -1).min(axis=1)
+        hull_hi[s:e] = r.out_hi.reshape(e - s, P, -1).max(axis=1)
+    out_lo = np.maximum(whole.out_lo, hull_lo)
+    out_hi = np.minimum(whole.out_hi, hull_hi)
+    return dataclasses.replace(whole, out_lo=out_lo, out_hi=out_hi)
