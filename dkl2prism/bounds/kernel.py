@@ -46,7 +46,8 @@ evaluations in the last branch-and-bound round, where nothing is steered by them
 the (S, m, p) reference form (the tests check that both agree to rounding) and serves interval_cholesky.
 Speed (measured on the Dubins benchmark grid, m = 400, see BENCHMARKS.md): the element-wise work runs on
 slices of 128 sub-boxes, whose temporaries stay in cache, and the trmm on slices of 512; BLAS is held to
-one thread (its own threads spin between the small products) and chunks of boxes run on a thread pool;
+one thread (its own threads spin between the small products); chunks of boxes can run on a thread pool
+(BranchAndBound.threads, off by default: it did not pay on two cores);
 in branch and bound the halves of a sub-box recompute only the enclosures that can still tighten them
 (see _bnb_chunk). Together 3-3.6x less CPU time than computing every enclosure on 2048-row slices, with
 the same bounds on that benchmark.
@@ -92,9 +93,11 @@ class BranchAndBound:
     # The variance's triangular product runs at twice the speed on 512 sub-boxes at a time (BLAS blocks),
     # so it is computed on its own, larger slices.
     var_slice_subboxes: int = 512
-    # Chunks of boxes are bounded on this many threads (numpy releases the GIL inside its loops);
-    # 0: one per available core.
-    threads: int = 0
+    # Chunks of boxes are bounded on this many threads (numpy releases the GIL inside its loops); 0: one per
+    # available core. One by default: on the 2-core development machine, quiet, two threads took 152 s of
+    # wall and 195 s of CPU for the GP benchmark (bench_bounds.py), one thread 155 s / 157 s (the loops are
+    # memory-bound: two threads contend for cache and memory bandwidth).
+    threads: int = 1
     # Also intersect with interval arithmetic through L^{-1} (two more m x m products per sub-box). In the
     # measurements the Taylor/Lipschitz variance bounds were tighter nearly everywhere, so it is off by default.
     interval_cholesky: bool = False
