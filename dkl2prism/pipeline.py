@@ -51,6 +51,11 @@ class CellBounds:
             *(np.concatenate([getattr(p, f.name) for p in parts], axis=1) for f in dataclasses.fields(CellBounds))
         )
 
+    @staticmethod
+    def of_actions(parts: list[Any]) -> CellBounds:
+        """From one PosteriorBoxBounds (arrays (n_cells, n)) per action, in action order."""
+        return CellBounds(*(np.stack([getattr(p, f.name) for p in parts]) for f in dataclasses.fields(CellBounds)))
+
 
 @dataclass(frozen=True)
 class Round:
@@ -121,12 +126,7 @@ def bound_posteriors(model: Any, partition: Partition, relaxations: tuple[Any, .
         parts.append(action_posterior_bounds(ap, partition.lower, partition.upper, relaxation=r))
         if progress is not None:
             progress(f"{a + 1}/{len(model.actions)} actions")
-    return CellBounds(
-        mean_lo=np.stack([p.mean_lo for p in parts]),
-        mean_hi=np.stack([p.mean_hi for p in parts]),
-        var_lo=np.stack([p.var_lo for p in parts]),
-        var_hi=np.stack([p.var_hi for p in parts]),
-    )
+    return CellBounds.of_actions(parts)
 
 
 def abstract(task: Task, partition: Partition, cb: CellBounds, rep: Reporter) -> IMDP:

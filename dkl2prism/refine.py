@@ -220,33 +220,19 @@ def bounds_for_refined(model: Any, prev: Any, plan: RefinementPlan,
     """Relaxations and posterior bounds on the refined partition, recomputing only the new cells (their
     relaxation on ``pieces`` sub-boxes per dimension, :func:`child_relaxation`)."""
     from dkl2prism.bounds.crown import LinearRelaxation
-    from dkl2prism.bounds.kernel import action_posterior_bounds
     from dkl2prism.pipeline import CellBounds
 
     P = plan.partition
     kept = np.arange(plan.n_kept)
     new = np.arange(plan.n_kept, P.n_cells)
-    # The parent's linear bounds restricted to every cell of the refined partition (kept cells are their
-    # own parents), computed once; the new cells' part feeds the posterior bounds.
+    relax_new, new_cb = box_bounds(model, prev, plan.parent[new], P.lower[new], P.upper[new], pieces)
     relaxations = None
-    relax_new = None
-    if prev.relaxations is not None:
+    if prev.relaxations is not None and relax_new is not None:
+        # kept cells are their own parents: their relaxation is the parent's, restricted to itself
         kept_relax = tuple(r.on_boxes(plan.parent[kept], P.lower[kept], P.upper[kept]) for r in prev.relaxations)
-        relax_new = tuple(child_relaxation(r, ap, plan.parent[new], P.lower[new], P.upper[new], pieces)
-                          for r, ap in zip(prev.relaxations, model.actions))
         relaxations = tuple(LinearRelaxation.concat([k, rn]) for k, rn in zip(kept_relax, relax_new))
-    parts = []
-    for a, ap in enumerate(model.actions):
-        r = None if relax_new is None else relax_new[a]
-        parts.append(action_posterior_bounds(ap, P.lower[new], P.upper[new], relaxation=r))
-    new_cb = CellBounds(
-        mean_lo=np.stack([p.mean_lo for p in parts]), mean_hi=np.stack([p.mean_hi for p in parts]),
-        var_lo=np.stack([p.var_lo for p in parts]), var_hi=np.stack([p.var_hi for p in parts]),
-    )
-    kept_cb = prev.cell_bounds.take(plan.parent[kept])
-    cb = CellBounds.concat([kept_cb, new_cb])
+    cb = CellBounds.concat([prev.cell_bounds.take(plan.parent[kept]), new_cb])
     return relaxations, cb
-
 
 # ---------------------------------------------------------------------------------------------------
 # Look-ahead: the rows a split would give, and whether they decide the children
@@ -272,22 +258,19 @@ def halves(P: Partition, cells: np.ndarray, dims: np.ndarray) -> tuple[np.ndarra
     return np.concatenate([cells, cells]), np.concatenate([lo, lo2]), np.concatenate([hi1, hi])
 
 
-def box_bounds(child_model: ChildModel, prev: Any, parent: np.ndarray, lo: np.ndarray, hi: np.ndarray,
-               pieces: tuple[int, ...] | None = None) -> Any:
-    """Posterior bounds over boxes inside cells ``parent`` of prev's partition (as for a refined cell, with
-    the relaxation on ``pieces`` sub-boxes per dimension; the look-ahead passes none: one box each)."""
+def box_bounds(model: Any, prev: Any, parent: np.ndarray, lo: np.ndarray, hi: np.ndarray,
+               pieces: tuple[int, ...] | None = None) -> tuple[Any, Any]:
+    """(relaxations or None, CellBounds) over boxes inside cells ``parent`` of prev's partition, as for a
+    refined cell (:func:`child_relaxation` with ``pieces`` sub-boxes per dimension; the look-ahead passes
+    none: one box each). Used by the refinement itself and by the look-ahead."""
     from dkl2prism.bounds.kernel import action_posterior_bounds
     from dkl2prism.pipeline import CellBounds
 
-    parts = []
-    for a, ap in enumerate(child_model.model.actions):
-        r = None if prev.relaxations is None else child_relaxation(prev.relaxations[a], ap, parent, lo, hi,
-                                                                   pieces)
-        parts.append(action_posterior_bounds(ap, lo, hi, relaxation=r))
-    return CellBounds(
-        mean_lo=np.stack([p.mean_lo for p in parts]), mean_hi=np.stack([p.mean_hi for p in parts]),
-        var_lo=np.stack([p.var_lo for p in parts]), var_hi=np.stack([p.var_hi for p in parts]),
-    )
+    relax = None if prev.relaxations is None else tuple(
+        child_relaxation(r, ap, parent, lo, hi, pieces) for r, ap in zip(prev.relaxations, model.actions))
+    parts = [action_posterior_bounds(ap, lo, hi, relaxation=None if relax is None else relax[a])
+             for a, ap in enumerate(model.actions)]
+    return relax, CellBounds.of_actions(parts)
 
 
 def _resolve(row_ptr: np.ndarray, lo: np.ndarray, hi: np.ndarray, v: np.ndarray, nature_min: bool) -> np.ndarray:
@@ -338,7 +321,7 @@ def one_step_values(round_: Any, child_model: ChildModel, parent: np.ndarray, lo
 
     P, T = round_.partition, round_.tables
     N = P.n_cells
-    cb = box_bounds(child_model, round_, parent, lo, hi)
+    _, cb = box_bounds(child_model.model, round_, parent, lo, hi)
     A = cb.mean_lo.shape[0]
     s0 = T.initial_dfa_state(parent)
     # successor values: cells by their DFA state, then outside (fails) and the truncation lump (0 for p̌,
