@@ -648,7 +648,7 @@ def _bounds_1d_grid(
     """One-dimensional kernel inputs (S-DKL): bound once on a fine grid of intervals covering all boxes,
     then each box's bound is the extreme over the grid intervals that cover it (a range-max query on a
     sparse table). Sound because the covering intervals' union contains the box; the over-reach is at
-    most one grid step at each end. The step is lengthscale / grid_per_lengthscale, or an eighth of the
+    most one grid step at each end. The step is lengthscale / grid_per_lengthscale, or a 32nd of the
     narrow boxes' width (their 10 % quantile) where that is finer: with a fixed step a refined cell's
     interval (on Dubins 0.02 wide against a step of 0.02) would be bounded over up to three times its width.
     None (bound each box directly) if the grid it needs would be too big."""
