@@ -13,6 +13,7 @@ import platform
 import resource
 import sys
 import time
+from dataclasses import replace
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -24,12 +25,14 @@ from dkl2prism.report import Reporter  # noqa: E402
 from dkl2prism.runner import print_summary_table, run_task  # noqa: E402
 
 EXPERIMENTS = {
-    # name: (spec, model kind, refinements, refine count)
+    # name: (spec, model kind, refinements, refine count[, synthesis.no_guarantee_action])
     "sys2d-f-dkl": ("sys2d_phi2", "f-dkl", 2, 200),
     "sys2d-s-dkl": ("sys2d_phi2", "s-dkl", 2, 200),
     "dubins-gp": ("dubins_phi1", "gp", 2, 10_000),
     "dubins-f-dkl": ("dubins_phi1", "f-dkl", 2, 10_000),
     "dubins-s-dkl": ("dubins_phi1", "s-dkl", 2, 9_200),
+    # the paper's tool's rule where no action guarantees anything (lowest action index): its accounting
+    "dubins-s-dkl-lowest": ("dubins_phi1", "s-dkl", 2, 9_200, "lowest"),
     "sys5d-s-dkl": ("sys5d_phi1", "s-dkl", 2, 6_000),
 }
 
@@ -46,8 +49,10 @@ def main() -> None:
     for name in args.only.split(","):
         if name not in EXPERIMENTS:
             sys.exit(f"unknown experiment {name!r}; known: {', '.join(EXPERIMENTS)}")
-        spec, kind, n_ref, count = EXPERIMENTS[name]
+        spec, kind, n_ref, count, *rule = EXPERIMENTS[name]
         task = load_task(ROOT / "specs" / f"{spec}.toml").with_model_kind(kind)
+        if rule:
+            task = replace(task, synthesis=replace(task.synthesis, no_guarantee_action=rule[0]))
         task = task.with_refinement(n_ref if args.refinements is None else args.refinements, count)
         run_dir = ROOT / "runs" / "bench" / name
         t0 = time.perf_counter()

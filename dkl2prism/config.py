@@ -83,10 +83,18 @@ class AbstractionConfig:
         return tuple(self.relax_split)
 
 
+NO_GUARANTEE_ACTIONS = ("storm", "lowest")
+
+
 @dataclass(frozen=True)
 class SynthesisConfig:
     threshold: float = 0.95  # Q^yes: p̌ ≥ threshold; Q^no: p̂ < threshold
     precision: float = 1e-6  # Storm's value-iteration precision
+    # Which action the strategy takes where no action guarantees anything (the robust optimum p̌* ≤ precision;
+    # synthesis/storm.py: hopeless_rows): "storm" = the action Storm's scheduler returns; "lowest" = the
+    # lowest-index action, the rule of the paper's tool (its value iteration keeps the first of tied actions).
+    # Changes p̂ there (so Q^no / Q^?), never p̌ by more than the precision.
+    no_guarantee_action: str = "storm"
 
 
 @dataclass(frozen=True)
@@ -359,6 +367,9 @@ def task_from_dict(raw: dict[str, Any], path: Path) -> Task:
         raise ConfigError(f"synthesis.threshold must be in (0, 1], got {synthesis.threshold}")
     if not 0 < synthesis.precision < 1:
         raise ConfigError(f"synthesis.precision must be in (0, 1), got {synthesis.precision}")
+    if synthesis.no_guarantee_action not in NO_GUARANTEE_ACTIONS:
+        raise ConfigError(f"synthesis.no_guarantee_action must be one of {', '.join(map(repr, NO_GUARANTEE_ACTIONS))}, "
+                          f"got {synthesis.no_guarantee_action!r}")
     refine = build_dataclass(RefineConfig, raw.get("refine", {}), "refine")
     if refine.rounds < 0 or refine.count <= 0:
         raise ConfigError("refine.rounds must be ≥ 0 and refine.count > 0")

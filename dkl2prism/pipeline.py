@@ -155,7 +155,8 @@ def synthesize_round(
         product = build_product(imdp, dfa)
     rep.debug(f"product: {product.n_states} states")
     with rep.stage("synthesis", f"Storm robust synthesis (precision {task.synthesis.precision:g})"):
-        result = synthesize(product, precision=task.synthesis.precision, progress=rep.progress("synthesis"))
+        result = synthesize(product, precision=task.synthesis.precision, progress=rep.progress("synthesis"),
+                            no_guarantee_action=task.synthesis.no_guarantee_action)
     strategy, p_lo, p_hi = result.dense_tables(product, partition.n_cells, dfa.n_states)
     # Pairs whose DFA state has already decided the run are merged into the accept/reject sinks of
     # the product; their values are exact: 1 once accepted, 0 once rejected.

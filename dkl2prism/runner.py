@@ -302,7 +302,10 @@ def _abstract_and_solve(task: Task, rd: Any, rep: Reporter, model: Any, partitio
     rep.debug(f"IMDP: {imdp.n_states} states, {imdp.n_rows} rows, {imdp.n_transitions} transitions")
     if export is not None:
         export.start(imdp)
-    synth_key = _hash("synthesis", imdp_key, task.formula, dataclasses.asdict(task.synthesis))
+    synth_conf = dataclasses.asdict(task.synthesis)
+    if synth_conf["no_guarantee_action"] == "storm":  # the default keeps the key (and caches) it had before
+        del synth_conf["no_guarantee_action"]
+    synth_key = _hash("synthesis", imdp_key, task.formula, synth_conf)
     before = dict(rep.timings)
     if rd.has_stage("synthesis", synth_key):
         with rep.stage("synthesis", "product and Storm synthesis" + tag, cached=True):

@@ -403,6 +403,31 @@ def _labels(product: Product) -> dict[str, np.ndarray]:
     }
 
 
+def lowest_rows_where_hopeless(product: Product, rows: np.ndarray, hopeless: np.ndarray) -> np.ndarray:
+    """``rows`` (one per product state), with the row of the lowest action index at the states ``hopeless``.
+
+    Meant for the states where no action guarantees more than ε (robust optimum ≤ ε): there every action
+    is optimal, and the choice only moves p̂. It cannot lower p̌ anywhere by more than ε. Let σ be the old
+    strategy, σ' the new one, H the changed states (p̌_σ(h) ≤ ε on H). For a resolution ν of the intervals
+    under σ', let ν' follow ν until H is first entered and resolve worst-case for σ from there. Both
+    strategies agree before H, so
+        p̌_σ(s) ≤ P_{σ,ν'}(F acc) = P_ν(F acc before H) + Σ_h P_ν(H first entered at h) p̌_σ(h)
+               ≤ P_{σ',ν}(F acc) + ε,
+    and minimising over ν gives p̌_σ ≤ p̌_σ' + ε. (The new strategy's p̌ and p̂ are then computed as always.)
+    """
+    hopeless = np.asarray(hopeless, dtype=bool)
+    if hopeless.shape != (product.n_states,) or np.shape(rows) != (product.n_states,):
+        raise ImdpError(f"lowest_rows_where_hopeless needs one row and one flag per product state "
+                        f"({product.n_states}), got {np.shape(rows)} and {hopeless.shape}")
+    action = product.row_action
+    row_state = product.row_state
+    lowest_action = np.minimum.reduceat(action, product.row_group[:-1])
+    hit = np.flatnonzero(action == lowest_action[row_state])
+    lowest = np.empty(product.n_states, dtype=np.int64)
+    lowest[row_state[hit]] = hit  # rows of one state have distinct actions: one hit per state
+    return np.where(hopeless, lowest, np.asarray(rows, dtype=np.int64))
+
+
 def _strategy_rows(product: Product, strategy: np.ndarray) -> np.ndarray:
     """Row of each state for a per-state action (−1: the state's first row, e.g. a sink's self-loop)."""
     strategy = np.asarray(strategy, dtype=np.int64)
@@ -482,14 +507,19 @@ def synthesize(
     precision: float = DEFAULT_PRECISION,
     progress: Progress | None = None,
     builder: Builder = "memory",
+    no_guarantee_action: str = "storm",
 ) -> SynthesisResult:
     """Robust strategy maximising the worst-case probability of satisfying φ, and its bounds p̌ ≤ p̂.
 
     ``precision`` is Storm's (relative) value-iteration stopping test; the bounds are sound whatever it is,
     it only sets how tight they are. ``progress`` receives one line per stage. ``builder``: see
-    :func:`build_storm_model`.
+    :func:`build_storm_model`. ``no_guarantee_action``: "storm" keeps Storm's scheduler everywhere;
+    "lowest" takes the lowest-index action where no action guarantees more than ``precision``
+    (:func:`lowest_rows_where_hopeless`).
     """
     _check_precision(precision)
+    if no_guarantee_action not in ("storm", "lowest"):
+        raise ConfigError(f"no_guarantee_action must be 'storm' or 'lowest', got {no_guarantee_action!r}")
     say = progress or (lambda _msg: None)
     t0 = time.perf_counter()
     product, n_lumped = lump_zero_lower_bounds(product)
@@ -510,6 +540,13 @@ def synthesize(
     env = _environment(precision)
     result = _check(model, 'Pmax=? [F "accept"]', "ROBUST", env, scheduler=True)
     rows = _scheduler_rows(result.get_scheduler(), product.row_group)
+    changed = False
+    if no_guarantee_action == "lowest":
+        optimum = np.asarray(result.get_value_vector(), dtype=np.float64)
+        new_rows = lowest_rows_where_hopeless(product, rows, optimum <= precision)
+        changed = bool(np.any(new_rows != rows))
+        say(f"{int(np.sum(new_rows != rows))} states without a guarantee take their lowest-index action")
+        rows = new_rows
     strategy = product.row_action[rows].copy()
     t2 = time.perf_counter()
     certified = _certified_bounds(product, rows, say) if product.n_states <= CERTIFY_MAX_STATES else None
@@ -518,7 +555,10 @@ def synthesize(
     else:
         say("p_lo: strategy fixed, intervals minimise P(F accept)")
         # the strategy's interval DTMC, made by Storm itself (keeps state indices; ~50x faster than rebuilding)
-        induced = model.apply_scheduler(result.get_scheduler().to_value_type(_stormpy().Interval), False)
+        if changed:
+            induced = _induced(product, rows, labels, builder)
+        else:
+            induced = model.apply_scheduler(result.get_scheduler().to_value_type(_stormpy().Interval), False)
         p_lo = np.asarray(_check(induced, 'Pmin=? [F "accept"]', "MINIMIZE", env).get_value_vector())
         t3 = time.perf_counter()
         say("p_hi: strategy fixed, 1 - min P(F fail)")
