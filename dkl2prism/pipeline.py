@@ -20,7 +20,7 @@ import numpy as np
 from dkl2prism import __version__
 from dkl2prism.config import Task
 from dkl2prism.data import Dataset, load_data_file, simulate, split_for_task
-from dkl2prism.errors import ConfigError
+from dkl2prism.errors import ConfigError, ImdpError
 from dkl2prism.imdp import IMDP
 from dkl2prism.partition import Partition
 from dkl2prism.report import Reporter
@@ -136,6 +136,29 @@ def abstract(task: Task, partition: Partition, cb: CellBounds, rep: Reporter) ->
         partition, cb.mean_lo, cb.mean_hi, cb.var_lo, cb.var_hi, task.system.noise_var,
         task.system.action_names, truncation=task.abstraction.truncation, progress=rep.progress("transitions"),
     )
+
+
+def abstract_refined(task: Task, partition: Partition, cb: CellBounds, prev: Round, parent: np.ndarray,
+                     rep: Reporter) -> IMDP:
+    """The IMDP of a refined partition from the previous round's: the rows of an unsplit cell whose box is
+    unchanged and none of whose successors was split are the previous rows, renumbered (the same numbers a
+    fresh build gives them, see abstraction.rebuild_after_split); every other row is recomputed."""
+    from dkl2prism.abstraction import assemble_imdp, rebuild_after_split, rows_of_imdp
+    from dkl2prism.abstraction.builder import MAX_TRANSITIONS
+
+    noise, truncation = task.system.noise_var, task.abstraction.truncation
+    pb = prev.cell_bounds
+    old = rows_of_imdp(prev.imdp, pb.mean_lo, pb.mean_hi, pb.var_lo, pb.var_hi, noise,
+                       truncation)
+    block = rebuild_after_split(old, partition, parent, cb.mean_lo, cb.mean_hi, cb.var_lo, cb.var_hi, noise,
+                                truncation, rep.progress("transitions"))
+    del old
+    if block.n_transitions > MAX_TRANSITIONS:
+        raise ImdpError(
+            f"the refined abstraction has {block.n_transitions:,} transitions, more than {MAX_TRANSITIONS:,} "
+            "(about 16 GB for the product and Storm); refine fewer cells per round (--refine-count)"
+        )
+    return assemble_imdp(partition, block, task.system.action_names)
 
 
 def make_dfa(task: Task) -> Any:

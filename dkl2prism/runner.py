@@ -289,15 +289,20 @@ def _abstract_and_solve(task: Task, rd: Any, rep: Reporter, model: Any, partitio
                                                            task.abstraction.relax_pieces(partition.dim)))
         timings.setdefault("relaxation", 0.0)
     imdp_key = _hash("imdp", part_key, cb.mean_lo, cb.mean_hi, cb.var_lo, cb.var_hi,
-                     dataclasses.asdict(task.abstraction), task.system.noise_var)
+                     dataclasses.asdict(task.abstraction), task.system.noise_var,
+                     *(["rebuilt from the previous round"] if parent is not None else []))
     if rd.has_stage("imdp", imdp_key):
         with rep.stage("transitions", "transition intervals" + tag, cached=True):
             arrays, meta = rd.load_stage("imdp", imdp_key)
             imdp = _imdp_from_arrays(arrays, meta)
         timings["transitions"] = 0.0
     else:
-        imdp = timed("transitions", f"transition intervals ({len(model.actions)} actions × {partition.n_cells} "
-                                    "cells)", lambda: pl.abstract(task, partition, cb, rep))
+        what = f"transition intervals ({len(model.actions)} actions × {partition.n_cells} cells)"
+        if parent is None:
+            imdp = timed("transitions", what, lambda: pl.abstract(task, partition, cb, rep))
+        else:  # reuse the previous round's rows where nothing they depend on changed
+            imdp = timed("transitions", what, lambda: pl.abstract_refined(task, partition, cb, parent[0],
+                                                                         parent[1].parent, rep))
         rd.save_stage("imdp", imdp_key, *_imdp_to_arrays(imdp))
     rep.debug(f"IMDP: {imdp.n_states} states, {imdp.n_rows} rows, {imdp.n_transitions} transitions")
     if export is not None:

@@ -17,6 +17,7 @@ from dkl2prism.abstraction import (
     build_imdp,
     build_rows,
     rebuild_after_split,
+    rows_of_imdp,
 )
 from dkl2prism.abstraction.builder import _make_room, _room
 from dkl2prism.bounds.transitions import TINY
@@ -245,6 +246,29 @@ def test_refined_partition_and_rebuild(small_grid: Partition) -> None:
     imdp2 = assemble_imdp(refined2, newer, ["a", "b"])
     assert_structure(imdp2, refined2, A)
     assert_rows_sound(imdp2, refined2, boxes2, noise, 15, rng)
+
+
+def test_rows_of_imdp_round_trip_and_rebuild_from_a_stored_imdp(small_grid: Partition) -> None:
+    """The runner keeps only the IMDP of a round: the rows recovered from it are the rows it was built from,
+    and a refinement rebuilt from them is the one rebuilt from the original rows (and sound)."""
+    rng = np.random.default_rng(21)
+    boxes = made_up_boxes(small_grid, 2, rng)
+    noise = np.array([1e-3, 2e-3])
+    ab = build_abstraction(small_grid, *boxes, noise, ["a", "b"], truncation=1e-6)
+    back = rows_of_imdp(ab.imdp, *boxes, noise, 1e-6)
+    for name in ("cells", "row_ptr", "col", "lo", "hi", "lump_hi", "boxes", "noise_var"):
+        np.testing.assert_array_equal(getattr(back, name), getattr(ab.rows, name), err_msg=name)
+    assert back.truncation == ab.rows.truncation and back.n_actions == 2
+    refined, parent = small_grid.split(np.array([2, 9]), np.array([1, 0]))
+    boxes1 = sub(boxes, parent)
+    from_rows = rebuild_after_split(ab.rows, refined, parent, *boxes1, noise, 1e-6)
+    from_imdp = rebuild_after_split(back, refined, parent, *boxes1, noise, 1e-6)
+    for name in ("row_ptr", "col", "lo", "hi", "lump_hi"):
+        np.testing.assert_array_equal(getattr(from_imdp, name), getattr(from_rows, name), err_msg=name)
+    imdp = assemble_imdp(refined, from_imdp, ["a", "b"])
+    assert_rows_sound(imdp, refined, boxes1, noise, 15, rng)
+    with pytest.raises(ImdpError, match="boxes of shape"):
+        rows_of_imdp(ab.imdp, *sub(boxes, slice(0, 3)), noise, 1e-6)
 
 
 def test_rebuild_recomputes_rows_whose_box_changed(small_grid: Partition) -> None:

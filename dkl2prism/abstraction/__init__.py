@@ -13,6 +13,7 @@ from dkl2prism.abstraction.builder import (
     build_rows,
     merge_blocks,
     rebuild_after_split,
+    rows_of_imdp,
 )
 
 __all__ = [
@@ -28,4 +29,5 @@ __all__ = [
     "build_rows",
     "merge_blocks",
     "rebuild_after_split",
+    "rows_of_imdp",
 ]

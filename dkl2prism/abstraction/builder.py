@@ -798,6 +798,8 @@ def rebuild_after_split(
     reuse_cell = reuse_row.all(axis=1)  # reuse whole cells (all actions) to keep blocks cell-aligned
     recompute = np.flatnonzero(~reuse_cell)
     keep_new = np.flatnonzero(reuse_cell)
+    if progress is not None:
+        progress(f"{keep_new.size} of {N_new} cells keep their rows, {recompute.size} recomputed")
     blocks: list[RowBlock] = []
     if keep_new.size:
         old_rows = (parent[keep_new][:, None] * A + np.arange(A)).reshape(-1)
@@ -845,6 +847,43 @@ def rebuild_after_split(
             )
         )
     return merge_blocks(blocks)
+
+
+def rows_of_imdp(
+    imdp: IMDP,
+    mean_lo: np.ndarray,
+    mean_hi: np.ndarray,
+    var_lo: np.ndarray,
+    var_hi: np.ndarray,
+    noise_var: np.ndarray,
+    truncation: float,
+) -> RowBlock:
+    """The :class:`RowBlock` an IMDP of :func:`assemble_imdp` was made from, given the boxes it was built
+    from ((n_actions, n_cells, n) each) and its noise and truncation: a stored round's rows for
+    :func:`rebuild_after_split`. The cells' rows are the IMDP's first n_cells·A rows, in the same order."""
+    N = imdp.n_cells
+    A = len(imdp.action_names)
+    boxes = np.stack([np.asarray(t, dtype=np.float64) for t in (mean_lo, mean_hi, var_lo, var_hi)], axis=-1)
+    if boxes.shape[:2] != (A, N):
+        raise ImdpError(f"rows_of_imdp: boxes of shape {boxes.shape[:3]} given for {A} actions × {N} cells")
+    expect_group = np.arange(N + 1, dtype=np.int64) * A
+    if (imdp.special_states != {OUTSIDE: N, TRUNCATED: N + 1} or imdp.n_states != N + 2
+            or not np.array_equal(imdp.row_group[: N + 1], expect_group)
+            or not np.array_equal(imdp.row_action[: N * A], np.tile(np.arange(A), N))):
+        raise ImdpError("rows_of_imdp needs an IMDP made by assemble_imdp (A rows per cell, outside, truncated)")
+    R = N * A
+    E = int(imdp.row_ptr[R])
+    col = imdp.col[:E]
+    entry_row = np.repeat(np.arange(R, dtype=np.int64), np.diff(imdp.row_ptr[: R + 1]))
+    lump_hi = np.zeros(R)
+    is_lump = col == N + 1
+    lump_hi[entry_row[is_lump]] = imdp.hi[:E][is_lump]
+    return RowBlock(
+        cells=np.arange(N, dtype=np.int64), n_actions=A, n_cells=N, row_ptr=imdp.row_ptr[: R + 1].copy(),
+        col=col.copy(), lo=imdp.lo[:E].copy(), hi=imdp.hi[:E].copy(), lump_hi=lump_hi, boxes=boxes,
+        noise_var=np.asarray(noise_var, dtype=np.float64).reshape(-1), truncation=float(truncation),
+        n_candidates=0, n_dropped=0, seconds=0.0,
+    )
 
 
 def assemble_imdp(
