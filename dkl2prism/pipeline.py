@@ -138,11 +138,15 @@ def abstract(task: Task, partition: Partition, cb: CellBounds, rep: Reporter) ->
     )
 
 
+REUSE_MIN_SHARE = 0.5  # reuse a refined round's rows only when they hold half the old transitions or more
+
+
 def abstract_refined(task: Task, partition: Partition, cb: CellBounds, prev: Round, parent: np.ndarray,
                      rep: Reporter) -> IMDP:
     """The IMDP of a refined partition from the previous round's: the rows of an unsplit cell whose box is
     unchanged and none of whose successors was split are the previous rows, renumbered (the same numbers a
-    fresh build gives them, see abstraction.rebuild_after_split); every other row is recomputed."""
+    fresh build gives them, see abstraction.rebuild_after_split); every other row is recomputed. Where
+    too little is reusable (below REUSE_MIN_SHARE of the transitions) every row is recomputed."""
     from dkl2prism.abstraction import assemble_imdp, rebuild_after_split, rows_of_imdp
     from dkl2prism.abstraction.builder import MAX_TRANSITIONS
 
@@ -151,7 +155,7 @@ def abstract_refined(task: Task, partition: Partition, cb: CellBounds, prev: Rou
     old = rows_of_imdp(prev.imdp, pb.mean_lo, pb.mean_hi, pb.var_lo, pb.var_hi, noise,
                        truncation)
     block = rebuild_after_split(old, partition, parent, cb.mean_lo, cb.mean_hi, cb.var_lo, cb.var_hi, noise,
-                                truncation, rep.progress("transitions"))
+                                truncation, rep.progress("transitions"), min_reuse_share=REUSE_MIN_SHARE)
     del old
     if block.n_transitions > MAX_TRANSITIONS:
         raise ImdpError(

@@ -267,6 +267,12 @@ def test_rows_of_imdp_round_trip_and_rebuild_from_a_stored_imdp(small_grid: Part
         np.testing.assert_array_equal(getattr(from_imdp, name), getattr(from_rows, name), err_msg=name)
     imdp = assemble_imdp(refined, from_imdp, ["a", "b"])
     assert_rows_sound(imdp, refined, boxes1, noise, 15, rng)
+    # too little to reuse: every row is recomputed, exactly as a fresh build
+    everything = rebuild_after_split(back, refined, parent, *boxes1, noise, 1e-6, min_reuse_share=1.01)
+    fresh = build_rows(refined, None, *boxes1, noise, 1e-6)
+    for name in ("row_ptr", "col", "lo", "hi", "lump_hi"):
+        np.testing.assert_array_equal(getattr(everything, name), getattr(fresh, name), err_msg=name)
+    assert from_imdp.n_candidates < everything.n_candidates
     with pytest.raises(ImdpError, match="boxes of shape"):
         rows_of_imdp(ab.imdp, *sub(boxes, slice(0, 3)), noise, 1e-6)
 

@@ -701,6 +701,8 @@ def merge_blocks(blocks: Sequence[RowBlock]) -> RowBlock:
     for b in blocks:
         if b.n_actions != A or b.n_cells != N:
             raise ImdpError("blocks to merge must come from the same partition and action set")
+    if len(blocks) == 1 and np.all(np.diff(blocks[0].cells) > 0):
+        return blocks[0]  # already one block in cell order
     cells = np.concatenate([b.cells for b in blocks])
     order = np.argsort(cells, kind="stable")
     if np.any(np.diff(cells[order]) == 0):
@@ -753,13 +755,17 @@ def rebuild_after_split(
     noise_var: np.ndarray,
     truncation: float = 1e-9,
     progress: Progress | None = None,
+    min_reuse_share: float = 0.0,
 ) -> RowBlock:
     """Rows of a refined partition, reusing the old rows where that is exact.
 
     ``partition, parent = old_partition.split(...)``; mean_lo … var_hi are the boxes of the NEW
     partition's cells, (n_actions, N_new, n). A row of an unsplit cell is reused (columns renumbered)
     when its box, noise and truncation are unchanged and none of its kept successors was split; every
-    other row is recomputed.
+    other row is recomputed. When the reusable rows hold less than ``min_reuse_share`` of the old
+    transitions, all rows are recomputed instead: renumbering and merging then cost more than they save
+    (Dubins, 9,200 of 25,600 cells split: 26 % of the cells, fewer of the transitions, reusable; 13.6 s
+    against 12.0 s for a fresh build).
     """
     parent = np.asarray(parent, dtype=np.int64).reshape(-1)
     N_new, N_old, A = partition.n_cells, old.n_cells, old.n_actions
@@ -798,8 +804,13 @@ def rebuild_after_split(
     reuse_cell = reuse_row.all(axis=1)  # reuse whole cells (all actions) to keep blocks cell-aligned
     recompute = np.flatnonzero(~reuse_cell)
     keep_new = np.flatnonzero(reuse_cell)
+    row_entries = np.diff(old.row_ptr).reshape(N_old, A).sum(axis=1)
+    reused_share = float(row_entries[parent[keep_new]].sum()) / max(1, old.n_transitions)
+    if reused_share < min_reuse_share:
+        keep_new, recompute = keep_new[:0], np.arange(N_new)
     if progress is not None:
-        progress(f"{keep_new.size} of {N_new} cells keep their rows, {recompute.size} recomputed")
+        progress(f"{keep_new.size} of {N_new} cells keep their rows ({100 * reused_share:.0f} % of the "
+                 f"transitions reusable), {recompute.size} recomputed")
     blocks: list[RowBlock] = []
     if keep_new.size:
         old_rows = (parent[keep_new][:, None] * A + np.arange(A)).reshape(-1)
@@ -879,8 +890,9 @@ def rows_of_imdp(
     is_lump = col == N + 1
     lump_hi[entry_row[is_lump]] = imdp.hi[:E][is_lump]
     return RowBlock(
-        cells=np.arange(N, dtype=np.int64), n_actions=A, n_cells=N, row_ptr=imdp.row_ptr[: R + 1].copy(),
-        col=col.copy(), lo=imdp.lo[:E].copy(), hi=imdp.hi[:E].copy(), lump_hi=lump_hi, boxes=boxes,
+        # views, not copies: a rebuild only reads the old rows (5D: 32 M entries, 0.8 GB)
+        cells=np.arange(N, dtype=np.int64), n_actions=A, n_cells=N, row_ptr=imdp.row_ptr[: R + 1],
+        col=col, lo=imdp.lo[:E], hi=imdp.hi[:E], lump_hi=lump_hi, boxes=boxes,
         noise_var=np.asarray(noise_var, dtype=np.float64).reshape(-1), truncation=float(truncation),
         n_candidates=0, n_dropped=0, seconds=0.0,
     )
