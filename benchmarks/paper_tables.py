@@ -33,7 +33,7 @@ EXPERIMENTS = {
     "dubins-s-dkl": ("dubins_phi1", "s-dkl", 2, 9_200),
     # the paper's tool's rule where no action guarantees anything (lowest action index): its accounting
     "dubins-s-dkl-lowest": ("dubins_phi1", "s-dkl", 2, 9_200, "lowest"),
-    "sys5d-s-dkl": ("sys5d_phi1", "s-dkl", 2, 6_000),
+    "sys5d-s-dkl": ("sys5d_phi1", "s-dkl", 2, 10_700),
 }
 
 

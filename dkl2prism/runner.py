@@ -11,6 +11,7 @@ Run directory layout (all written atomically; ``manifest.json`` last):
 from __future__ import annotations
 
 import dataclasses
+import functools
 import hashlib
 import json
 import time
@@ -76,6 +77,23 @@ def _hash(*parts: Any) -> str:
     return h.hexdigest()[:20]
 
 
+@functools.cache
+def _code_digest(*parts: str) -> str:
+    """Digest of the package's source files under ``parts`` (files or folders of dkl2prism/).
+
+    Part of each stage's key, next to its inputs: a run directory made by other code (an older version,
+    say, with looser or unsound bounds) recomputes the stages that code computed instead of silently
+    reusing results the current code would not give. Any edit of those files counts, comments included."""
+    root = Path(__file__).resolve().parent
+    h = hashlib.sha256()
+    for part in parts:
+        path = root / part
+        for f in sorted(path.rglob("*.py")) if path.is_dir() else [path]:
+            h.update(f.relative_to(root).as_posix().encode())
+            h.update(f.read_bytes())
+    return h.hexdigest()[:16]
+
+
 def run_task(task: Task, out: Path, rep: Reporter | None = None, plots: bool = True) -> Run:
     """Run the task in ``out`` (created or resumed) and return the finished run."""
     from dkl2prism.io.rundir import RunDir
@@ -100,7 +118,7 @@ def run_task(task: Task, out: Path, rep: Reporter | None = None, plots: bool = T
     X = task.system.state_space
     learn_key = _hash("learn", task.system.name, raw.get("system"), X.lower, X.upper, task.system.noise_var,
                       list(task.system.action_names), raw.get("data", {}), dataclasses.asdict(task.model),
-                      task.seed, _file_digest(task.data_path()))
+                      task.seed, _file_digest(task.data_path()), _code_digest("learning", "data", "systems"))
     model_dir = out / "model"
     key_file = out / "model.key"  # which learn key the model in model/ was trained under
     model = None
@@ -256,7 +274,8 @@ def _abstract_and_solve(task: Task, rd: Any, rep: Reporter, model: Any, partitio
     if parent is None:
         pieces = task.abstraction.relax_pieces(partition.dim)
         # The split changes the output boxes; one box per cell keeps the key (and the caches) it had before.
-        relax_key = _hash("relax", part_key, *([list(pieces)] if any(k > 1 for k in pieces) else []))
+        relax_key = _hash("relax", part_key, *([list(pieces)] if any(k > 1 for k in pieces) else []),
+                          _code_digest("bounds/crown.py"))
         if all(ap.network is None for ap in model.actions):  # the plain GP: no network to relax
             relaxations = None
             timings["relaxation"] = 0.0
@@ -270,7 +289,7 @@ def _abstract_and_solve(task: Task, rd: Any, rep: Reporter, model: Any, partitio
                                               f"{partition.n_cells} cells",
                                 lambda: pl.relax(model, partition, rep.progress("relaxation"), pieces))
             rd.save_stage("relaxation", relax_key, *_relaxations_to_arrays(relaxations))
-        cb_key = _hash("posterior", relax_key)
+        cb_key = _hash("posterior", relax_key, _code_digest("bounds/kernel.py", "learning/posterior.py"))
         if rd.has_stage("posterior", cb_key):
             with rep.stage("posterior_bounds", "posterior mean/variance bounds", cached=True):
                 arrays, _ = rd.load_stage("posterior", cb_key)
@@ -290,7 +309,8 @@ def _abstract_and_solve(task: Task, rd: Any, rep: Reporter, model: Any, partitio
         timings.setdefault("relaxation", 0.0)
     imdp_key = _hash("imdp", part_key, cb.mean_lo, cb.mean_hi, cb.var_lo, cb.var_hi,
                      dataclasses.asdict(task.abstraction), task.system.noise_var,
-                     *(["rebuilt from the previous round"] if parent is not None else []))
+                     *(["rebuilt from the previous round"] if parent is not None else []),
+                     _code_digest("abstraction", "bounds/transitions.py", "partition"))
     if rd.has_stage("imdp", imdp_key):
         with rep.stage("transitions", "transition intervals" + tag, cached=True):
             arrays, meta = rd.load_stage("imdp", imdp_key)
@@ -310,7 +330,7 @@ def _abstract_and_solve(task: Task, rd: Any, rep: Reporter, model: Any, partitio
     synth_conf = dataclasses.asdict(task.synthesis)
     if synth_conf["no_guarantee_action"] == "storm":  # the default keeps the key (and caches) it had before
         del synth_conf["no_guarantee_action"]
-    synth_key = _hash("synthesis", imdp_key, task.formula, synth_conf)
+    synth_key = _hash("synthesis", imdp_key, task.formula, synth_conf, _code_digest("synthesis", "spec"))
     before = dict(rep.timings)
     if rd.has_stage("synthesis", synth_key):
         with rep.stage("synthesis", "product and Storm synthesis" + tag, cached=True):

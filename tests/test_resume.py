@@ -388,3 +388,30 @@ def test_switching_back_to_earlier_model_settings_loads_the_right_model(
     with np.load(reused / "stages" / "posterior" / key) as a, np.load(fresh / "stages" / "posterior" / key) as b:
         for name in b.files:
             assert np.array_equal(a[name], b[name]), f"posterior bounds {name} come from another model"
+
+
+def test_other_code_for_a_stage_recomputes_it(capsys: pytest.CaptureFixture[str], baseline: Path, tmp_path: Path,
+                                              monkeypatch: pytest.MonkeyPatch) -> None:
+    """A run directory made by other code (here: another kernel-bound module) recomputes that stage instead of
+    reusing its old results; the stages before it stay cached, and so does the IMDP when the new bounds are
+    the same numbers (its key hashes them)."""
+    from dkl2prism import runner
+
+    real = runner._code_digest
+    monkeypatch.setattr(runner, "_code_digest",
+                        lambda *parts: real(*parts) + ("-other" if "bounds/kernel.py" in parts else ""))
+    out, log = rerun(capsys, baseline, tmp_path, TINY)
+    assert "[learn] learning: cached" in log
+    assert "[posterior_bounds] posterior mean/variance bounds: cached" not in log
+    assert "[posterior_bounds] posterior mean/variance bounds ..." in log
+    assert "[transitions] transition intervals: cached" in log
+    assert_same_result(baseline, out)
+
+
+def test_code_digest_follows_the_source() -> None:
+    from dkl2prism import runner
+
+    a = runner._code_digest("bounds/kernel.py")
+    assert a == runner._code_digest("bounds/kernel.py") and len(a) == 16
+    assert a != runner._code_digest("bounds/crown.py")
+    assert runner._code_digest("synthesis") != runner._code_digest("spec")  # folders: every .py file in them
