@@ -83,7 +83,7 @@ class AbstractionConfig:
         return tuple(self.relax_split)
 
 
-NO_GUARANTEE_ACTIONS = ("storm", "lowest", "optimistic")
+NO_GUARANTEE_ACTIONS = ("storm", "lowest")
 
 
 @dataclass(frozen=True)
@@ -92,9 +92,8 @@ class SynthesisConfig:
     precision: float = 1e-6  # Storm's value-iteration precision
     # Which action the strategy takes where no action guarantees anything (the robust optimum p̌* ≤ precision;
     # synthesis/storm.py: hopeless_rows): "storm" = the action Storm's scheduler returns; "lowest" = the
-    # lowest-index action, the rule of the paper's tool (its value iteration keeps the first of tied actions);
-    # "optimistic" = the action of the best case (intervals resolved in the controller's favour). Changes p̂
-    # there (so Q^no / Q^?), never p̌ by more than the precision.
+    # lowest-index action, the rule of the paper's tool (its value iteration keeps the first of tied actions).
+    # Changes p̂ there (so Q^no / Q^?), never p̌ by more than the precision.
     no_guarantee_action: str = "storm"
 
 

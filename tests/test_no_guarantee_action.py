@@ -58,12 +58,6 @@ def test_lowest_index_only_where_hopeless_by_hand(certified, monkeypatch):
     ref_lo, _ref_hi, ref_no_fail = _reference_bounds(product, lowest.strategy)
     np.testing.assert_allclose(lowest.p_lo, ref_lo, atol=1e-7)
     np.testing.assert_allclose(lowest.p_hi, ref_no_fail, atol=1e-7)
-    # "optimistic" takes the best case there: "up" (a w.p. up to 0.4), p̂ = 0.4; elsewhere as Storm
-    best = synthesize(product, precision=1e-9, no_guarantee_action="optimistic")
-    assert best.strategy[c3] == product.action_names.index("up")
-    assert best.p_hi[c3] == pytest.approx(0.4, abs=1e-7) and best.p_lo[c3] == pytest.approx(0.0, abs=1e-9)
-    for c in (0, 4):
-        assert best.strategy[cell[c]] == down
 
 
 def test_rows_changed_only_at_flagged_states():
@@ -93,20 +87,14 @@ def test_lowest_rule_keeps_p_lo_and_its_bounds_are_sound(seed, certified, monkey
     imdp = random_imdp(200, 4, 6, seed, width=0.9)
     product = build_product(imdp, ltlf_to_dfa("G(!b) & F(a) & F(c)", imdp.propositions))
     storm = synthesize(product, precision=1e-9)
+    lowest = synthesize(product, precision=1e-9, no_guarantee_action="lowest")
     opt = reachability(product, [product.accept]).values
+    assert np.all(lowest.p_lo >= storm.p_lo - 2e-8)
     hopeless = opt <= 1e-9
     assert hopeless.sum() > 0
-    his = {}
-    for rule in ("lowest", "optimistic"):
-        other = synthesize(product, precision=1e-9, no_guarantee_action=rule)
-        assert np.all(other.p_lo >= storm.p_lo - 2e-8), rule
-        ref_lo, _ref_hi, ref_no_fail = _reference_bounds(product, other.strategy)
-        assert np.all(other.p_lo <= ref_lo + 1e-9), rule
-        assert np.all(other.p_hi >= ref_no_fail - 1e-9), rule
-        np.testing.assert_array_equal(other.strategy[~hopeless], storm.strategy[~hopeless])
-        his[rule] = other.p_hi
-    # the best case is never below the lowest-index choice on the whole (it maximises reachability)
-    assert his["optimistic"][hopeless].sum() >= his["lowest"][hopeless].sum() - 1e-6
+    ref_lo, _ref_hi, ref_no_fail = _reference_bounds(product, lowest.strategy)
+    assert np.all(lowest.p_lo <= ref_lo + 1e-9)
+    assert np.all(lowest.p_hi >= ref_no_fail - 1e-9)
 
 
 def test_config_rejects_an_unknown_rule(tmp_path):
@@ -114,7 +102,7 @@ def test_config_rejects_an_unknown_rule(tmp_path):
     spec = tmp_path / "t.toml"
     spec.write_text('name = "t"\nsystem = "sys2d"\nformula = "F(a)"\n[regions]\na = [[[-0.5, 0.5], [-0.5, 0.5]]]\n'
                     '[synthesis]\nno_guarantee_action = "random"\n')
-    with pytest.raises(ConfigError, match="no_guarantee_action must be one of 'storm', 'lowest', 'optimistic'"):
+    with pytest.raises(ConfigError, match="no_guarantee_action must be one of 'storm', 'lowest'"):
         load_task(spec)
     with pytest.raises(ConfigError, match="no_guarantee_action"):
         synthesize(None, no_guarantee_action="random")  # type: ignore[arg-type]

@@ -395,40 +395,6 @@ def _induced(product: Product, rows: np.ndarray, labels: dict[str, np.ndarray], 
     )
 
 
-def _restricted(product: Product, keep: np.ndarray, labels: dict[str, np.ndarray],
-                builder: Builder) -> tuple[Any, np.ndarray, np.ndarray]:
-    """The interval MDP with only the rows ``keep`` (a mask over rows, at least one per state): (Storm model,
-    its row groups, the product row of each of its rows)."""
-    sel = np.flatnonzero(keep)
-    counts = product.row_ptr[sel + 1] - product.row_ptr[sel]
-    offsets = np.cumsum(counts) - counts
-    entries = np.repeat(product.row_ptr[sel] - offsets, counts) + np.arange(int(counts.sum()), dtype=np.int64)
-    per_state = np.bincount(product.row_state[sel], minlength=product.n_states)
-    if np.any(per_state == 0):
-        raise ImdpError("a restricted model needs at least one row in every state")
-    row_group = np.concatenate([[0], np.cumsum(per_state)]).astype(np.int64)
-    row_ptr = np.concatenate([[0], np.cumsum(counts)]).astype(np.int64)
-    model = build_storm_model(row_group, row_ptr, product.col[entries], product.lo[entries], product.hi[entries],
-                              labels, builder)
-    return model, row_group, sel
-
-
-def optimistic_rows_where_hopeless(product: Product, rows: np.ndarray, hopeless: np.ndarray, precision: float,
-                                   labels: dict[str, np.ndarray], builder: Builder = "memory") -> np.ndarray:
-    """``rows``, with the states ``hopeless`` taking the action of a best-case strategy: the one maximising
-    P(F accept) when the intervals help (Storm's COOPERATIVE resolution), with every other state held to its
-    row in ``rows``. Where nothing is guaranteed this keeps the best chance the abstraction allows. Only
-    hopeless states change, so p̌ drops by at most what they guaranteed (:func:`lowest_rows_where_hopeless`)."""
-    hopeless = np.asarray(hopeless, dtype=bool)
-    row_state = product.row_state
-    keep = hopeless[row_state]
-    keep[rows] = True
-    model, row_group, sel = _restricted(product, keep, labels, builder)
-    result = _check(model, 'Pmax=? [F "accept"]', "COOPERATIVE", _environment(precision), scheduler=True)
-    chosen = sel[_scheduler_rows(result.get_scheduler(), row_group)]
-    return np.where(hopeless, chosen, rows)
-
-
 def _labels(product: Product) -> dict[str, np.ndarray]:
     return {
         "accept": np.array([product.accept]),
@@ -548,14 +514,12 @@ def synthesize(
     ``precision`` is Storm's (relative) value-iteration stopping test; the bounds are sound whatever it is,
     it only sets how tight they are. ``progress`` receives one line per stage. ``builder``: see
     :func:`build_storm_model`. ``no_guarantee_action``: "storm" keeps Storm's scheduler everywhere;
-    where no action guarantees more than ``precision``, "lowest" takes the lowest-index action
-    (:func:`lowest_rows_where_hopeless`) and "optimistic" a best-case action
-    (:func:`optimistic_rows_where_hopeless`).
+    "lowest" takes the lowest-index action where no action guarantees more than ``precision``
+    (:func:`lowest_rows_where_hopeless`).
     """
     _check_precision(precision)
-    if no_guarantee_action not in ("storm", "lowest", "optimistic"):
-        raise ConfigError(f"no_guarantee_action must be 'storm', 'lowest' or 'optimistic', got "
-                          f"{no_guarantee_action!r}")
+    if no_guarantee_action not in ("storm", "lowest"):
+        raise ConfigError(f"no_guarantee_action must be 'storm' or 'lowest', got {no_guarantee_action!r}")
     say = progress or (lambda _msg: None)
     t0 = time.perf_counter()
     product, n_lumped = lump_zero_lower_bounds(product)
@@ -577,15 +541,11 @@ def synthesize(
     result = _check(model, 'Pmax=? [F "accept"]', "ROBUST", env, scheduler=True)
     rows = _scheduler_rows(result.get_scheduler(), product.row_group)
     changed = False
-    if no_guarantee_action != "storm":
-        hopeless = np.asarray(result.get_value_vector(), dtype=np.float64) <= precision
-        if no_guarantee_action == "lowest":
-            new_rows = lowest_rows_where_hopeless(product, rows, hopeless)
-        else:
-            say("best-case actions where nothing is guaranteed (COOPERATIVE Pmax)")
-            new_rows = optimistic_rows_where_hopeless(product, rows, hopeless, precision, labels, builder)
+    if no_guarantee_action == "lowest":
+        optimum = np.asarray(result.get_value_vector(), dtype=np.float64)
+        new_rows = lowest_rows_where_hopeless(product, rows, optimum <= precision)
         changed = bool(np.any(new_rows != rows))
-        say(f"{int(np.sum(new_rows != rows))} of {int(hopeless.sum())} states without a guarantee change action")
+        say(f"{int(np.sum(new_rows != rows))} states without a guarantee take their lowest-index action")
         rows = new_rows
     strategy = product.row_action[rows].copy()
     t2 = time.perf_counter()
