@@ -91,7 +91,7 @@ class SynthesisConfig:
     threshold: float = 0.95  # Q^yes: p̌ ≥ threshold; Q^no: p̂ < threshold
     precision: float = 1e-6  # Storm's value-iteration precision
     # Which action the strategy takes where no action guarantees anything (the robust optimum p̌* ≤ precision;
-    # synthesis/storm.py: hopeless_rows): "storm" = the action Storm's scheduler returns; "lowest" = the
+    # synthesis/storm.py: lowest_rows_where_hopeless): "storm" = the action Storm's scheduler returns; "lowest" = the
     # lowest-index action, the rule of the paper's tool (its value iteration keeps the first of tied actions).
     # Changes p̂ there (so Q^no / Q^?), never p̌ by more than the precision.
     no_guarantee_action: str = "storm"

@@ -152,8 +152,7 @@ def abstract_refined(task: Task, partition: Partition, cb: CellBounds, prev: Rou
 
     noise, truncation = task.system.noise_var, task.abstraction.truncation
     pb = prev.cell_bounds
-    old = rows_of_imdp(prev.imdp, pb.mean_lo, pb.mean_hi, pb.var_lo, pb.var_hi, noise,
-                       truncation)
+    old = rows_of_imdp(prev.imdp, pb.mean_lo, pb.mean_hi, pb.var_lo, pb.var_hi, noise, truncation)
     block = rebuild_after_split(old, partition, parent, cb.mean_lo, cb.mean_hi, cb.var_lo, cb.var_hi, noise,
                                 truncation, rep.progress("transitions"), min_reuse_share=REUSE_MIN_SHARE)
     del old

@@ -273,9 +273,7 @@ def _abstract_and_solve(task: Task, rd: Any, rep: Reporter, model: Any, partitio
     # relaxation + posterior bounds: computed for new cells only in a refinement round
     if parent is None:
         pieces = task.abstraction.relax_pieces(partition.dim)
-        # The split changes the output boxes; one box per cell keeps the key (and the caches) it had before.
-        relax_key = _hash("relax", part_key, *([list(pieces)] if any(k > 1 for k in pieces) else []),
-                          _code_digest("bounds/crown.py"))
+        relax_key = _hash("relax", part_key, list(pieces), _code_digest("bounds/crown.py"))
         if all(ap.network is None for ap in model.actions):  # the plain GP: no network to relax
             relaxations = None
             timings["relaxation"] = 0.0
@@ -327,10 +325,8 @@ def _abstract_and_solve(task: Task, rd: Any, rep: Reporter, model: Any, partitio
     rep.debug(f"IMDP: {imdp.n_states} states, {imdp.n_rows} rows, {imdp.n_transitions} transitions")
     if export is not None:
         export.start(imdp)
-    synth_conf = dataclasses.asdict(task.synthesis)
-    if synth_conf["no_guarantee_action"] == "storm":  # the default keeps the key (and caches) it had before
-        del synth_conf["no_guarantee_action"]
-    synth_key = _hash("synthesis", imdp_key, task.formula, synth_conf, _code_digest("synthesis", "spec"))
+    synth_key = _hash("synthesis", imdp_key, task.formula, dataclasses.asdict(task.synthesis),
+                      _code_digest("synthesis", "spec"))
     before = dict(rep.timings)
     if rd.has_stage("synthesis", synth_key):
         with rep.stage("synthesis", "product and Storm synthesis" + tag, cached=True):

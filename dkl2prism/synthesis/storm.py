@@ -33,6 +33,7 @@ from typing import Any, Literal
 
 import numpy as np
 
+from dkl2prism.config import NO_GUARANTEE_ACTIONS
 from dkl2prism.errors import ConfigError, ImdpError, ToolError
 from dkl2prism.imdp.model import IMDP, SINK_ACTION
 from dkl2prism.spec.dfa import ltlf_to_dfa
@@ -518,8 +519,9 @@ def synthesize(
     (:func:`lowest_rows_where_hopeless`).
     """
     _check_precision(precision)
-    if no_guarantee_action not in ("storm", "lowest"):
-        raise ConfigError(f"no_guarantee_action must be 'storm' or 'lowest', got {no_guarantee_action!r}")
+    if no_guarantee_action not in NO_GUARANTEE_ACTIONS:
+        raise ConfigError(f"no_guarantee_action must be one of {', '.join(map(repr, NO_GUARANTEE_ACTIONS))}, "
+                          f"got {no_guarantee_action!r}")
     say = progress or (lambda _msg: None)
     t0 = time.perf_counter()
     product, n_lumped = lump_zero_lower_bounds(product)
