@@ -227,17 +227,21 @@ def terminal_propositions(dfa: Any) -> list[str]:
 
 
 def classify(task: Task, tables: StrategyTables) -> dict[str, float]:
-    """Q^yes / Q^no / Q^? as shares of the volume of X."""
+    """Q^yes / Q^no / Q^? as shares of the volume of X, and the part of Q^? where the strategy guarantees
+    nothing (p̌ ≤ the solver's precision): there the action only moves p̂ (BENCHMARKS.md, "Where no action
+    guarantees anything")."""
     p_lo, p_hi = tables.cell_bounds()
     vol = tables.partition.volumes
     total = task.system.state_space.volume
     thr = task.synthesis.threshold
     yes = p_lo >= thr
     no = (p_hi < thr) & ~yes
+    maybe = ~yes & ~no
     return {
         "q_yes": float(vol[yes].sum() / total),
         "q_no": float(vol[no].sum() / total),
-        "q_maybe": float(vol[~yes & ~no].sum() / total),
+        "q_maybe": float(vol[maybe].sum() / total),
+        "q_maybe_no_guarantee": float(vol[maybe & (p_lo <= task.synthesis.precision)].sum() / total),
     }
 
 

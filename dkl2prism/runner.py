@@ -409,15 +409,18 @@ def _file_digest(path: Path | None) -> str | None:
 
 def print_summary_table(summary: dict[str, Any]) -> str:
     rows = [("initial", summary)] + [(f"refinement {i + 1}", r) for i, r in enumerate(summary.get("refinements", []))]
-    head = f"{'round':<14}{'cells':>8}{'states':>8}{'product':>9}{'Q^yes %':>9}{'Q^no %':>9}{'Q^? %':>9}{'time s':>9}"
+    head = (f"{'round':<14}{'cells':>8}{'states':>8}{'product':>9}{'Q^yes %':>9}{'Q^no %':>9}{'Q^? %':>9}"
+            f"{'(p̌≈0)':>8}{'time s':>9}")
     lines = [f"task {summary.get('spec')}  model {summary.get('model')}  formula {summary.get('formula')}", head,
              "-" * len(head)]
     for name, r in rows:
         t = sum(v for k, v in r.get("timings_s", {}).items() if k not in ("total", "learn", "product_and_synthesis"))
+        none = f"{100 * r['q_maybe_no_guarantee']:.2f}" if "q_maybe_no_guarantee" in r else "–"  # older runs
         lines.append(f"{name:<14}{r['cells']:>8}{r['states']:>8}{r['product_states']:>9}{100 * r['q_yes']:>9.2f}"
-                     f"{100 * r['q_no']:>9.2f}{100 * r['q_maybe']:>9.2f}{t:>9.1f}")
+                     f"{100 * r['q_no']:>9.2f}{100 * r['q_maybe']:>9.2f}{none:>8}{t:>9.1f}")
     tt = summary.get("timings_s", {})
-    lines.append(f"learning {tt.get('learn', 0):.1f} s, total {tt.get('total', 0):.1f} s")
+    lines.append(f"learning {tt.get('learn', 0):.1f} s, total {tt.get('total', 0):.1f} s; (p̌≈0): the part of Q^? "
+                 "where no action guarantees anything")
     return "\n".join(lines)
 
 

@@ -28,7 +28,7 @@ FIXTURES = Path(__file__).resolve().parent / "fixtures"
 TINY = FIXTURES / "tiny.toml"
 TINY_DATA = FIXTURES / "tiny_data.toml"
 ROUND_FIELDS = ("cells", "states", "imdp_states", "actions", "transitions", "product_states", "q_yes", "q_no",
-                "q_maybe", "timings_s")
+                "q_maybe", "q_maybe_no_guarantee", "timings_s")
 ROUND_TIMINGS = ("relaxation", "posterior_bounds", "transitions", "product", "synthesis")
 IN_A = np.array([0.1, -0.2])  # region a = [-0.5, 0.5]²
 IN_B = np.array([1.5, 1.25])  # region b = [1, 2]²
@@ -141,6 +141,7 @@ def test_run_writes_summary_with_all_fields(tiny_run: Path) -> None:
     for q in ("q_yes", "q_no", "q_maybe"):
         assert 0.0 <= s[q] <= 1.0
     assert abs(s["q_yes"] + s["q_no"] + s["q_maybe"] - 1.0) < 1e-9
+    assert 0.0 <= s["q_maybe_no_guarantee"] <= s["q_maybe"]
     for k in ("learn", "relaxation", "posterior_bounds", "transitions", "product", "synthesis", "total"):
         assert isinstance(s["timings_s"][k], (int, float)) and s["timings_s"][k] >= 0.0, k
     assert s["timings_s"]["relaxation"] == 0.0  # plain GP: no network to relax
