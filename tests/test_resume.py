@@ -56,7 +56,8 @@ def interrupted_at(out: Path, tmp_path: Path, stage: str, sig: signal.Signals) -
     errfile = tmp_path / f"stderr-{stage}.txt"
     with open(errfile, "w") as err:
         proc = subprocess.Popen(command(out), cwd=ROOT, stderr=err, stdout=subprocess.DEVNULL, start_new_session=True,
-                                env=env(DKL2PRISM_TEST_STOP_AT=stage, DKL2PRISM_TEST_STOP_FILE=str(marker)))
+                                env=env(DKL2PRISM_TEST_STOP_AT=stage, DKL2PRISM_TEST_STOP_FILE=str(marker),
+                                        PYTHONFAULTHANDLER="1"))
         try:
             deadline = time.monotonic() + 240
             while not marker.exists():
@@ -64,7 +65,14 @@ def interrupted_at(out: Path, tmp_path: Path, stage: str, sig: signal.Signals) -
                 assert time.monotonic() < deadline, f"stage {stage} never started"
                 time.sleep(0.05)
             os.killpg(proc.pid, sig)  # the whole process group, as Ctrl-C in a terminal or a job kill does
-            rc = proc.wait(timeout=120)
+            try:
+                rc = proc.wait(timeout=120)
+            except subprocess.TimeoutExpired:
+                # say where it hangs: SIGABRT makes the fault handler print every thread's stack to stderr
+                os.killpg(proc.pid, signal.SIGABRT)
+                proc.wait(timeout=30)
+                stack = errfile.read_text()
+                raise AssertionError(f"the run did not exit within 120 s of {sig.name}:\n{stack}") from None
         finally:
             if proc.poll() is None:
                 proc.kill()
