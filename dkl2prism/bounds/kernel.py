@@ -280,6 +280,17 @@ class _SubBounds:
     # where a term-by-term mean enclosure was the tightest on either side (steers _bnb_chunk)
     termwise_won: np.ndarray
 
+    @staticmethod
+    def with_points(mean_lo: np.ndarray, mean_hi: np.ndarray, var_lo: np.ndarray, var_hi: np.ndarray,
+                    mu_points: tuple[np.ndarray, ...], var_seen: np.ndarray, termwise_won: np.ndarray) -> _SubBounds:
+        """The bounds, with the attained mean range taken over the posterior means at a few points of each
+        sub-box (``mu_points``: arrays (S,), e.g. at the centre and at the quadratic bounds' extremisers)."""
+        return _SubBounds(
+            mean_lo=mean_lo, mean_hi=mean_hi, var_lo=var_lo, var_hi=var_hi,
+            mean_seen_lo=np.minimum.reduce(mu_points), mean_seen_hi=np.maximum.reduce(mu_points),
+            var_seen=var_seen, termwise_won=termwise_won,
+        )
+
 
 def _bound_subboxes_dense(
     pre: _Prepared, c: np.ndarray, h: np.ndarray, interval_cholesky: bool = False
@@ -367,14 +378,8 @@ def _bound_subboxes_dense(
     # attained values: the centre and the maximiser/minimiser of the quadratic bounds
     mu_hi_pt = _mean_at(pre, c + w_hi)
     mu_lo_pt = _mean_at(pre, c + w_lo)
-    return _SubBounds(
-        mean_lo=mean_lo,
-        mean_hi=mean_hi,
-        var_lo=var_lo,
-        var_hi=var_hi,
-        mean_seen_lo=np.minimum(np.minimum(mu_c, mu_lo_pt), mu_hi_pt),
-        mean_seen_hi=np.maximum(np.maximum(mu_c, mu_lo_pt), mu_hi_pt),
-        var_seen=np.clip(var_c, 0.0, s2),
+    return _SubBounds.with_points(
+        mean_lo, mean_hi, var_lo, var_hi, (mu_c, mu_lo_pt, mu_hi_pt), var_seen=np.clip(var_c, 0.0, s2),
         termwise_won=(np.minimum(hi_int, hi_lin) < hi_rk) | (np.maximum(lo_int, lo_lin) > lo_rk),
     )
 
@@ -531,16 +536,8 @@ def _bound_subboxes(
         mu_hi_pt, mu_lo_pt = mu_pts[:S_], mu_pts[S_:]
     else:
         mu_hi_pt = mu_lo_pt = mu_c
-    return _SubBounds(
-        mean_lo=mean_lo,
-        mean_hi=mean_hi,
-        var_lo=var_lo,
-        var_hi=var_hi,
-        mean_seen_lo=np.minimum(np.minimum(mu_c, mu_lo_pt), mu_hi_pt),
-        mean_seen_hi=np.maximum(np.maximum(mu_c, mu_lo_pt), mu_hi_pt),
-        var_seen=var_seen,
-        termwise_won=termwise_won,
-    )
+    return _SubBounds.with_points(mean_lo, mean_hi, var_lo, var_hi, (mu_c, mu_lo_pt, mu_hi_pt), var_seen,
+                                  termwise_won)
 
 
 def _variance_taylor(
