@@ -24,6 +24,7 @@ from dkl2prism.systems import Box, System, load_system
 MAX_RELAX_SUBBOXES = 4096  # prod(abstraction.relax_split): CROWN passes per cell
 
 MODEL_KINDS = ("gp", "nngp", "nngp-l", "f-dkl", "f-dkl-l", "s-dkl", "s-dkl-l")
+NETWORK_LAYOUTS = ("shared", "per_output")
 
 
 @dataclass(frozen=True)
@@ -38,6 +39,14 @@ class DataConfig:
 class ModelConfig:
     kind: str = "s-dkl"
     hidden: tuple[int, ...] = (64, 64)
+    # "shared": one network n -> hidden -> n per action (the paper's); "per_output": one network
+    # n -> hidden -> 1 per action and output, joined block-diagonally (learning/networks.py:
+    # train_networks_per_output), which CROWN bounds far more tightly where outputs need different inputs.
+    networks: str = "shared"
+    # each network is C x + d + MLP(x): the least-squares linear fit plus an MLP of its residual
+    # (learning/networks.py: with_linear_part); CROWN bounds it far more tightly where f is mostly linear
+    # (BENCHMARKS.md: sys5d Q^? 66.60 → 37.28 %, Dubins 42.25 → 37.96 % initially). false: the plain MLP.
+    linear_part: bool = True
     epochs: int = 200  # network pre-training epochs (stochastic mini-batches)
     batch_size: int = 64
     lr: float = 1e-3

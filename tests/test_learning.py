@@ -90,7 +90,8 @@ def test_limited_networks_see_only_d_pred(sys2d, splits):
     # the -l kind runs as many optimiser steps as the full kind: epochs scaled by |D_a| / |D_pred| batches
     bs = FAST.batch_size
     epochs = FAST.epochs * (-(-len(d_a.for_action(0)[0]) // bs)) // (-(-len(xs[0]) // bs))
-    nets, _ = train_networks(xs, ys, FAST.hidden, epochs, FAST.batch_size, FAST.lr, seed=5)
+    nets, _ = train_networks(xs, ys, FAST.hidden, epochs, FAST.batch_size, FAST.lr, seed=5,
+                             linear_part=FAST.linear_part)
     x = torch.as_tensor(np.random.default_rng(1).uniform(-2, 2, (50, 2)))
     with torch.no_grad():
         for a in range(4):
@@ -328,8 +329,9 @@ def paper_splits(sys2d):
 
 @pytest.fixture(scope="module")
 def paper_models(sys2d, paper_splits):
-    """GP and S-DKL on the paper's 2D data sizes (network 2-64-64-2, shortened training)."""
-    cfg = ModelConfig(hidden=(64, 64), epochs=150, gp_steps=150, gp_lr=0.1)
+    """GP and S-DKL on the paper's 2D data sizes (the paper's plain network 2-64-64-2, no linear part,
+    shortened training): the over-confidence these tests reproduce is the paper's models'."""
+    cfg = ModelConfig(hidden=(64, 64), epochs=150, gp_steps=150, gp_lr=0.1, linear_part=False)
     return {kind: train_model(dataclasses.replace(cfg, kind=kind), sys2d, *paper_splits, seed=0)
             for kind in ("gp", "s-dkl")}
 

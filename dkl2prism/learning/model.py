@@ -3,7 +3,8 @@
 Per action a (all actions trained together, see networks.py and gp.py):
 
 1. network g_a (all kinds but ``gp``): ReLU MLP n -> hidden -> n predicting x+, trained on D_a
-   (``-l`` kinds: on D_pred only), standardisation folded in, frozen.
+   (``-l`` kinds: on D_pred only), standardisation folded in, frozen. With model.networks =
+   "per_output", g_a is n networks n -> hidden -> 1, one per output, joined block-diagonally.
 2. one GP per output dimension j on D_pred, with kernel input and target by kind:
 
    | kind          | kernel input z(x) | GP target       | mean                     |
@@ -34,12 +35,12 @@ import numpy as np
 import torch
 from torch import nn
 
-from dkl2prism.config import MODEL_KINDS, ModelConfig
+from dkl2prism.config import MODEL_KINDS, NETWORK_LAYOUTS, ModelConfig
 from dkl2prism.data import Dataset
 from dkl2prism.errors import CalibrationWarning, ConfigError, DataError, RunDirError
 from dkl2prism.learning.calibration import CalibrationRecord, calibrate_action, mean_standardised_square
 from dkl2prism.learning.gp import GPHyper, group_by_size, posterior_arrays, stable_hyper, train_batch_gp
-from dkl2prism.learning.networks import build_sequential, layer_sizes, train_networks
+from dkl2prism.learning.networks import build_sequential, layer_sizes, train_networks, train_networks_per_output
 from dkl2prism.learning.posterior import ActionPosterior, DimPosterior, network_forward
 from dkl2prism.systems import System
 
@@ -164,6 +165,9 @@ def _check_inputs(model_cfg: ModelConfig, system: System, d_a: Dataset, d_pred: 
             raise ConfigError(
                 f"model.hidden must be a non-empty list of positive layer widths, got {model_cfg.hidden}"
             )
+    if model_cfg.networks not in NETWORK_LAYOUTS:
+        raise ConfigError(f"model.networks must be one of {', '.join(repr(v) for v in NETWORK_LAYOUTS)}, "
+                          f"got {model_cfg.networks!r}")
     if model_cfg.gp_steps < 0 or not model_cfg.gp_lr > 0:
         raise ConfigError("model.gp_steps must be ≥ 0 and model.gp_lr positive")
     if not 0 < model_cfg.coverage_required <= 1:
@@ -201,7 +205,11 @@ def train_model(model_cfg: ModelConfig, system: System, d_a: Dataset, d_pred: Da
     if uses_network(kind):
         src = d_pred if network_on_pred_only(kind) else d_a
         data = [src.for_action(a) for a in range(n_act)]
-        say(f"{kind}: pretraining {n_act} networks {n}-{'-'.join(map(str, model_cfg.hidden))}-{n} "
+        per_output = model_cfg.networks == "per_output"
+        shape = f"{n}-{'-'.join(map(str, model_cfg.hidden))}-{1 if per_output else n}"
+        say(f"{kind}: pretraining {n_act * n if per_output else n_act} networks {shape}"
+            f"{' (one per action and output)' if per_output else ''}"
+            f"{' plus a linear part' if model_cfg.linear_part else ''} "
             f"on {'D_pred' if network_on_pred_only(kind) else 'D_a'} ({sum(len(d[0]) for d in data)} points)")
         epochs = model_cfg.epochs
         if network_on_pred_only(kind):
@@ -211,8 +219,9 @@ def train_model(model_cfg: ModelConfig, system: System, d_a: Dataset, d_pred: Da
             steps_full = -(-min(len(d_a.for_action(a)[0]) for a in range(n_act)) // bs)
             steps_l = -(-min(len(d[0]) for d in data) // bs)
             epochs = max(1, epochs * steps_full // max(1, steps_l))
-        trained, mse = train_networks([d[0] for d in data], [d[1] for d in data], model_cfg.hidden,
-                                      epochs, model_cfg.batch_size, model_cfg.lr, seed, say)
+        trainer = train_networks_per_output if per_output else train_networks
+        trained, mse = trainer([d[0] for d in data], [d[1] for d in data], model_cfg.hidden,
+                               epochs, model_cfg.batch_size, model_cfg.lr, seed, say, model_cfg.linear_part)
         nets = list(trained)
 
     # GP inputs and standardised targets for every (action, dim) pair, flattened as index a * n + j.

@@ -73,11 +73,24 @@ def _epoch_batches(n_points: np.ndarray, batch_size: int, epochs: int, rng: np.r
 
 def train_networks(xs: Sequence[np.ndarray], ys: Sequence[np.ndarray], hidden: Sequence[int], epochs: int,
                    batch_size: int, lr: float, seed: int,
-                   progress: Callable[[str], None] | None = None) -> tuple[list[nn.Sequential], np.ndarray]:
-    """Train one MLP n -> hidden -> n per action on (xs[a], ys[a]); return frozen float64 networks
-    mapping raw x to raw predicted x+, and each action's final training MSE per dimension (A, n)."""
+                   progress: Callable[[str], None] | None = None,
+                   linear_part: bool = False) -> tuple[list[nn.Sequential], np.ndarray]:
+    """Train one MLP n -> hidden -> n_y per action on (xs[a], ys[a]) (n_y = ys[a].shape[1]); return frozen
+    float64 networks mapping raw x to raw predicted targets, and each final training MSE per target (A, n_y).
+
+    ``linear_part``: each network is y ≈ C x + d + N(x), with C, d the least-squares linear fit of the data
+    and the MLP N trained on the residual y - (C x + d); see :func:`with_linear_part` for why and how.
+    """
+    if linear_part:
+        fits = [_linear_fit(x, y) for x, y in zip(xs, ys)]
+        resid = [y - (x @ C.T + d) for (x, y), (C, d) in zip(zip(xs, ys), fits)]
+        mlps, _ = train_networks(xs, resid, hidden, epochs, batch_size, lr, seed, progress)
+        nets = [with_linear_part(m, C, d, x.min(axis=0), x.max(axis=0)) for m, (C, d), x in zip(mlps, fits, xs)]
+        mse = np.stack([np.mean((_forward_np(net, x) - y) ** 2, axis=0) for net, x, y in zip(nets, xs, ys)])
+        return nets, mse
     n_nets = len(xs)
     n = xs[0].shape[1]
+    n_y = ys[0].shape[1]
     gen = torch.Generator().manual_seed(seed)
     rng = np.random.default_rng(seed)
     # Standardisation per action and dimension (a constant dimension keeps scale 1).
@@ -89,12 +102,12 @@ def train_networks(xs: Sequence[np.ndarray], ys: Sequence[np.ndarray], hidden: S
     n_max = int(n_points.max())
     # Pad to (A, N_max, n); the batch indices never reach the padding.
     xs_t = torch.zeros(n_nets, n_max, n)
-    ys_t = torch.zeros(n_nets, n_max, n)
+    ys_t = torch.zeros(n_nets, n_max, n_y)
     for a in range(n_nets):
         xs_t[a, : n_points[a]] = torch.as_tensor((xs[a] - mx[a]) / sx[a], dtype=torch.float32)
         ys_t[a, : n_points[a]] = torch.as_tensor((ys[a] - my[a]) / sy[a], dtype=torch.float32)
 
-    sizes = [n, *hidden, n]
+    sizes = [n, *hidden, n_y]
     layers = _init_batched_layers(sizes, n_nets, gen)
     params = [p for wb in layers for p in wb]
     opt = torch.optim.Adam(params, lr=lr, fused=True)
@@ -160,6 +173,128 @@ def _fold_into_sequential(layers: list[tuple[torch.Tensor, torch.Tensor]], a: in
             lin.bias.requires_grad_(False)
             mods.append(lin)
             if i < last:
+                mods.append(nn.ReLU())
+    net = nn.Sequential(*mods)
+    net.eval()
+    return net
+
+
+def _linear_fit(x: np.ndarray, y: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Least-squares C (n_y, n), d (n_y) minimising |y - (x C^T + d)|^2 (float64)."""
+    X1 = np.hstack([np.asarray(x, dtype=np.float64), np.ones((len(x), 1))])
+    coef, *_ = np.linalg.lstsq(X1, np.asarray(y, dtype=np.float64), rcond=None)
+    return coef[:-1].T.copy(), coef[-1].copy()
+
+
+def with_linear_part(mlp: nn.Sequential, C: np.ndarray, d: np.ndarray, lo: np.ndarray, hi: np.ndarray
+                     ) -> nn.Sequential:
+    """The network x -> C x + d + mlp(x), written as a plain Linear/ReLU ``nn.Sequential``.
+
+    Why: most of a next-state map is often linear (x1+ ≈ x1 + 0.35 on sys5d). A plain MLP must carry that
+    linear part through its ReLUs, so its weights are large and, over a cell, many ReLUs are unstable;
+    CROWN pays slack for each. With the linear part outside the MLP, the MLP only models the small
+    residual, its weights are small, and CROWN's slack shrinks with them (sys5d, one box per cell: median
+    width of x1 0.15 against a sampled range 0.13, and 0.29 without the linear part; BENCHMARKS.md).
+
+    How, keeping one Sequential (so prediction, saving, the block-diagonal join and CROWN need nothing
+    new): each output j gets one pass-through neuron per layer carrying p_j = C_j x + d_j + K_j. The
+    first layer computes it, each hidden layer copies it with weight 1, and the last layer adds it with
+    weight 1 and bias -K_j. K_j = 1 - min over D of (C_j x + d_j), D = [lo - w, hi + w] with w = hi - lo
+    (the data's box widened by its own width on every side), so p_j ≥ 1 > 0 on D: every ReLU it passes is
+    the identity there, the network equals C x + d + mlp(x) on D, and CROWN, whose pre-activation bounds
+    of p_j over any box inside D are ≥ 0, treats these neurons as active, i.e. exactly (their upper and
+    lower lines are both a = z). Outside D the pass-through may clip; prediction and bounds still use
+    this same network, so nothing becomes unsound, the model only extrapolates differently.
+    """
+    C = np.atleast_2d(np.asarray(C, dtype=np.float64))
+    d = np.asarray(d, dtype=np.float64).reshape(-1)
+    lins = [m for m in mlp if isinstance(m, nn.Linear)]
+    n_y, n = C.shape
+    if lins[0].in_features != n or lins[-1].out_features != n_y or d.shape != (n_y,):
+        raise ValueError(f"with_linear_part: C is {C.shape}, d {d.shape}, but the MLP maps "
+                         f"{lins[0].in_features} -> {lins[-1].out_features}")
+    lo, hi = np.asarray(lo, dtype=np.float64), np.asarray(hi, dtype=np.float64)
+    w = hi - lo
+    d_lo, d_hi = lo - w, hi + w
+    K = 1.0 - (np.minimum(C * d_lo[None, :], C * d_hi[None, :]).sum(axis=1) + d)
+    Ct, dt, Kt = (torch.as_tensor(v, dtype=torch.float64) for v in (C, d, K))
+    eye = torch.eye(n_y, dtype=torch.float64)
+    mods: list[nn.Module] = []
+    last = len(lins) - 1
+    with torch.no_grad():
+        for i, lin in enumerate(lins):
+            W, b = lin.weight.detach().double(), lin.bias.detach().double()
+            if i == 0 and i == last:  # no hidden layer: the MLP is affine, so is the whole map
+                W2, b2 = W + Ct, b + dt
+            elif i == 0:
+                W2, b2 = torch.cat([W, Ct]), torch.cat([b, dt + Kt])
+            elif i == last:
+                W2, b2 = torch.cat([W, eye], dim=1), b - Kt
+            else:
+                W2 = torch.block_diag(W, eye)
+                b2 = torch.cat([b, torch.zeros(n_y, dtype=torch.float64)])
+            out = nn.Linear(W2.shape[1], W2.shape[0], dtype=torch.float64)
+            out.weight.copy_(W2)
+            out.bias.copy_(b2)
+            out.weight.requires_grad_(False)
+            out.bias.requires_grad_(False)
+            mods.append(out)
+            if i < last:
+                mods.append(nn.ReLU())
+    net = nn.Sequential(*mods)
+    net.eval()
+    return net
+
+
+def train_networks_per_output(xs: Sequence[np.ndarray], ys: Sequence[np.ndarray], hidden: Sequence[int],
+                              epochs: int, batch_size: int, lr: float, seed: int,
+                              progress: Callable[[str], None] | None = None,
+                              linear_part: bool = False) -> tuple[list[nn.Sequential], np.ndarray]:
+    """One MLP n -> hidden -> 1 per action *and output* j (all A·n trained at once, as in train_networks),
+    each action's n networks then joined into one block-diagonal network n -> n·hidden -> n.
+
+    Why: a shared network n -> hidden -> n mixes every input into every hidden neuron, so over a cell
+    the ReLUs that the outputs x3..x5 need are unstable, and CROWN's box for output x1 pays for them even
+    where x1+ does not depend on x3..x5. A network of its own for x1+ learns small weights on inputs it
+    does not need. Measured on sys5d (400 cells, action a1, BENCHMARKS.md): median CROWN width of x1 on a
+    whole cell 0.29 (per output, hidden 32-32) against 1.13 (shared 64-64-64), sampled range 0.13.
+
+    The joined network computes what the n separate ones do (the off-block weights are exact zeros; only
+    BLAS's order of summation differs, a rounding-level change), and CROWN on it gives each output the
+    bound CROWN gives that output's own network: a backward pass from output j never leaves block j,
+    since every product with a zero block is zero (bounds/crown.py). Everything downstream (prediction,
+    GP features, bounds) uses the joined network itself, so the bounds are of the function that predicts,
+    and nothing needs to know the networks were trained apart.
+    """
+    n_act = len(xs)
+    n_y = ys[0].shape[1]
+    nets, mse = train_networks([x for x in xs for _ in range(n_y)],
+                               [y[:, [j]] for y in ys for j in range(n_y)],
+                               hidden, epochs, batch_size, lr, seed, progress, linear_part)
+    joined = [block_diagonal(nets[a * n_y : (a + 1) * n_y]) for a in range(n_act)]
+    return joined, mse.reshape(n_act, n_y)
+
+
+def block_diagonal(nets: Sequence[nn.Sequential]) -> nn.Sequential:
+    """Networks n -> h_1 -> ... -> h_L -> 1 (same sizes) as one network n -> k·h_1 -> ... -> k·h_L -> k whose
+    output j is network j's: the first layer stacks the networks' rows, later layers are block-diagonal."""
+    sizes = layer_sizes(nets[0])
+    if any(layer_sizes(m) != sizes for m in nets) or sizes[-1] != 1:
+        raise ValueError("block_diagonal: the networks must have equal layer sizes and one output each")
+    lins = [[m for m in net if isinstance(m, nn.Linear)] for net in nets]
+    mods: list[nn.Module] = []
+    with torch.no_grad():
+        for i in range(len(sizes) - 1):
+            ws = [ls[i].weight for ls in lins]
+            w = torch.cat(ws, dim=0) if i == 0 else torch.block_diag(*ws)
+            b = torch.cat([ls[i].bias for ls in lins])
+            lin = nn.Linear(w.shape[1], w.shape[0], dtype=torch.float64)
+            lin.weight.copy_(w)
+            lin.bias.copy_(b)
+            lin.weight.requires_grad_(False)
+            lin.bias.requires_grad_(False)
+            mods.append(lin)
+            if i < len(sizes) - 2:
                 mods.append(nn.ReLU())
     net = nn.Sequential(*mods)
     net.eval()
