@@ -142,14 +142,15 @@ def test_task_file_reads_networks():
 
 
 def test_linear_part_hand_case():
-    # mlp(x) = relu(x) (1 -> 1 -> 1), C = 2, d = -1; data box [0, 1] so D = [-1, 2], K = 1 - min_D(2x - 1) = 4.
+    # mlp(x) = relu(x) (1 -> 1 -> 1), C = 2, d = -1; data box [0, 1]: w = 1 + 0 + 1 + 1 = 3, D = [-3, 4],
+    # K = 1 - min_D(2x - 1) = 1 - (-7) = 8.
     mlp = _random_net([1, 1, 1], 0)
     mlp[0].weight.fill_(1.0), mlp[0].bias.fill_(0.0), mlp[2].weight.fill_(1.0), mlp[2].bias.fill_(0.0)
     net = with_linear_part(mlp, np.array([[2.0]]), np.array([-1.0]), np.array([0.0]), np.array([1.0]))
-    assert net[0].weight.tolist() == [[1.0], [2.0]] and net[0].bias.tolist() == [0.0, 3.0]
-    assert net[2].weight.tolist() == [[1.0, 1.0]] and net[2].bias.tolist() == [-4.0]
-    x = torch.tensor([[-1.0], [-0.5], [0.0], [0.7], [2.0]], dtype=torch.float64)
-    assert np.allclose(net(x)[:, 0].numpy(), [-3.0, -2.0, -1.0, 2 * 0.7 - 1 + 0.7, 5.0], rtol=0, atol=1e-15)
+    assert net[0].weight.tolist() == [[1.0], [2.0]] and net[0].bias.tolist() == [0.0, 7.0]
+    assert net[2].weight.tolist() == [[1.0, 1.0]] and net[2].bias.tolist() == [-8.0]
+    x = torch.tensor([[-3.0], [-0.5], [0.0], [0.7], [4.0]], dtype=torch.float64)
+    assert np.allclose(net(x)[:, 0].numpy(), [-7.0, -2.0, -1.0, 2 * 0.7 - 1 + 0.7, 11.0], rtol=0, atol=1e-14)
     # on a box inside D, CROWN is exact for this network: 3x - 1 on [0, 1] (relu active), 2x - 1 on [-1, 0]
     r = relax_network(net, np.array([[0.0], [-1.0]]), np.array([[1.0], [0.0]]))
     assert np.allclose(r.out_lo[:, 0], [-1.0, -3.0]) and np.allclose(r.out_hi[:, 0], [2.0, -1.0])
@@ -161,7 +162,7 @@ def test_linear_part_network_equals_linear_plus_mlp_and_crown_is_sound():
     C, d = rng.normal(size=(2, 3)) * 3, rng.normal(size=2)
     lo, hi = np.array([-1.0, 0.0, 2.0]), np.array([1.0, 4.0, 3.0])
     net = with_linear_part(mlp, C, d, lo, hi)
-    x = lo + (hi - lo) * rng.uniform(-1.0, 2.0, size=(3000, 3))  # all of D = data box ± its width
+    x = lo + (hi - lo) * rng.uniform(-1.0, 2.0, size=(3000, 3))  # inside D (the data box ± more than its width)
     with torch.no_grad():
         want = mlp(torch.from_numpy(x)).numpy() + x @ C.T + d
         assert np.allclose(net(torch.from_numpy(x)).numpy(), want, rtol=1e-12, atol=1e-12)

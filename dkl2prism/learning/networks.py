@@ -199,8 +199,9 @@ def with_linear_part(mlp: nn.Sequential, C: np.ndarray, d: np.ndarray, lo: np.nd
     How, keeping one Sequential (so prediction, saving, the block-diagonal join and CROWN need nothing
     new): each output j gets one pass-through neuron per layer carrying p_j = C_j x + d_j + K_j. The
     first layer computes it, each hidden layer copies it with weight 1, and the last layer adds it with
-    weight 1 and bias -K_j. K_j = 1 - min over D of (C_j x + d_j), D = [lo - w, hi + w] with w = hi - lo
-    (the data's box widened by its own width on every side), so p_j ≥ 1 > 0 on D: every ReLU it passes is
+    weight 1 and bias -K_j. K_j = 1 - min over D of (C_j x + d_j), D = [lo - w, hi + w] with
+    w = (hi - lo) + |lo| + |hi| + 1 (the data's box [lo, hi] widened on every side by more than its own
+    width and its distance from 0), so p_j ≥ 1 > 0 on D: every ReLU it passes is
     the identity there, the network equals C x + d + mlp(x) on D, and CROWN, whose pre-activation bounds
     of p_j over any box inside D are ≥ 0, treats these neurons as active, i.e. exactly (their upper and
     lower lines are both a = z). Outside D the pass-through may clip; prediction and bounds still use
@@ -214,7 +215,7 @@ def with_linear_part(mlp: nn.Sequential, C: np.ndarray, d: np.ndarray, lo: np.nd
         raise ValueError(f"with_linear_part: C is {C.shape}, d {d.shape}, but the MLP maps "
                          f"{lins[0].in_features} -> {lins[-1].out_features}")
     lo, hi = np.asarray(lo, dtype=np.float64), np.asarray(hi, dtype=np.float64)
-    w = hi - lo
+    w = (hi - lo) + np.abs(lo) + np.abs(hi) + 1.0  # generous even where the data are constant in a dim
     d_lo, d_hi = lo - w, hi + w
     K = 1.0 - (np.minimum(C * d_lo[None, :], C * d_hi[None, :]).sum(axis=1) + d)
     Ct, dt, Kt = (torch.as_tensor(v, dtype=torch.float64) for v in (C, d, K))
