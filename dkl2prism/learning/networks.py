@@ -148,10 +148,28 @@ def _run_steps(layers: list[tuple[torch.Tensor, torch.Tensor]], opt: torch.optim
             progress(f"network pretraining: step {step + 1}/{steps}, mean loss {loss.item() / n_nets:.3g}")
 
 
+def _frozen_sequential(affine: Sequence[tuple[torch.Tensor, torch.Tensor]]) -> nn.Sequential:
+    """Affine maps (W_k (d_out, d_in), b_k) as a frozen float64 Linear/ReLU/.../Linear ``nn.Sequential``."""
+    mods: list[nn.Module] = []
+    with torch.no_grad():
+        for i, (w, b) in enumerate(affine):
+            lin = nn.Linear(w.shape[1], w.shape[0], dtype=torch.float64)
+            lin.weight.copy_(w)
+            lin.bias.copy_(b)
+            lin.weight.requires_grad_(False)
+            lin.bias.requires_grad_(False)
+            mods.append(lin)
+            if i < len(affine) - 1:
+                mods.append(nn.ReLU())
+    net = nn.Sequential(*mods)
+    net.eval()
+    return net
+
+
 def _fold_into_sequential(layers: list[tuple[torch.Tensor, torch.Tensor]], a: int, mx: np.ndarray,
                           sx: np.ndarray, my: np.ndarray, sy: np.ndarray) -> nn.Sequential:
     """Network a as a float64 nn.Sequential on raw x with the standardisation folded in."""
-    mods: list[nn.Module] = []
+    affine: list[tuple[torch.Tensor, torch.Tensor]] = []
     last = len(layers) - 1
     with torch.no_grad():
         for i, (w, b) in enumerate(layers):
@@ -166,17 +184,8 @@ def _fold_into_sequential(layers: list[tuple[torch.Tensor, torch.Tensor]], a: in
                 s = torch.as_tensor(sy)
                 wt = s[:, None] * wt
                 bt = s * bt + torch.as_tensor(my)
-            lin = nn.Linear(wt.shape[1], wt.shape[0], dtype=torch.float64)
-            lin.weight.copy_(wt)
-            lin.bias.copy_(bt)
-            lin.weight.requires_grad_(False)
-            lin.bias.requires_grad_(False)
-            mods.append(lin)
-            if i < last:
-                mods.append(nn.ReLU())
-    net = nn.Sequential(*mods)
-    net.eval()
-    return net
+            affine.append((wt, bt))
+    return _frozen_sequential(affine)
 
 
 def _linear_fit(x: np.ndarray, y: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -220,31 +229,19 @@ def with_linear_part(mlp: nn.Sequential, C: np.ndarray, d: np.ndarray, lo: np.nd
     K = 1.0 - (np.minimum(C * d_lo[None, :], C * d_hi[None, :]).sum(axis=1) + d)
     Ct, dt, Kt = (torch.as_tensor(v, dtype=torch.float64) for v in (C, d, K))
     eye = torch.eye(n_y, dtype=torch.float64)
-    mods: list[nn.Module] = []
+    affine = []
     last = len(lins) - 1
-    with torch.no_grad():
-        for i, lin in enumerate(lins):
-            W, b = lin.weight.detach().double(), lin.bias.detach().double()
-            if i == 0 and i == last:  # no hidden layer: the MLP is affine, so is the whole map
-                W2, b2 = W + Ct, b + dt
-            elif i == 0:
-                W2, b2 = torch.cat([W, Ct]), torch.cat([b, dt + Kt])
-            elif i == last:
-                W2, b2 = torch.cat([W, eye], dim=1), b - Kt
-            else:
-                W2 = torch.block_diag(W, eye)
-                b2 = torch.cat([b, torch.zeros(n_y, dtype=torch.float64)])
-            out = nn.Linear(W2.shape[1], W2.shape[0], dtype=torch.float64)
-            out.weight.copy_(W2)
-            out.bias.copy_(b2)
-            out.weight.requires_grad_(False)
-            out.bias.requires_grad_(False)
-            mods.append(out)
-            if i < last:
-                mods.append(nn.ReLU())
-    net = nn.Sequential(*mods)
-    net.eval()
-    return net
+    for i, lin in enumerate(lins):
+        W, b = lin.weight.detach().double(), lin.bias.detach().double()
+        if i == 0 and i == last:  # no hidden layer: the MLP is affine, so is the whole map
+            affine.append((W + Ct, b + dt))
+        elif i == 0:
+            affine.append((torch.cat([W, Ct]), torch.cat([b, dt + Kt])))
+        elif i == last:
+            affine.append((torch.cat([W, eye], dim=1), b - Kt))
+        else:
+            affine.append((torch.block_diag(W, eye), torch.cat([b, torch.zeros(n_y, dtype=torch.float64)])))
+    return _frozen_sequential(affine)
 
 
 def train_networks_per_output(xs: Sequence[np.ndarray], ys: Sequence[np.ndarray], hidden: Sequence[int],
@@ -283,23 +280,12 @@ def block_diagonal(nets: Sequence[nn.Sequential]) -> nn.Sequential:
     if any(layer_sizes(m) != sizes for m in nets) or sizes[-1] != 1:
         raise ValueError("block_diagonal: the networks must have equal layer sizes and one output each")
     lins = [[m for m in net if isinstance(m, nn.Linear)] for net in nets]
-    mods: list[nn.Module] = []
-    with torch.no_grad():
-        for i in range(len(sizes) - 1):
-            ws = [ls[i].weight for ls in lins]
-            w = torch.cat(ws, dim=0) if i == 0 else torch.block_diag(*ws)
-            b = torch.cat([ls[i].bias for ls in lins])
-            lin = nn.Linear(w.shape[1], w.shape[0], dtype=torch.float64)
-            lin.weight.copy_(w)
-            lin.bias.copy_(b)
-            lin.weight.requires_grad_(False)
-            lin.bias.requires_grad_(False)
-            mods.append(lin)
-            if i < len(sizes) - 2:
-                mods.append(nn.ReLU())
-    net = nn.Sequential(*mods)
-    net.eval()
-    return net
+    affine = []
+    for i in range(len(sizes) - 1):
+        ws = [ls[i].weight.detach() for ls in lins]
+        w = torch.cat(ws, dim=0) if i == 0 else torch.block_diag(*ws)
+        affine.append((w, torch.cat([ls[i].bias.detach() for ls in lins])))
+    return _frozen_sequential(affine)
 
 
 def _forward_np(net: nn.Sequential, x: np.ndarray) -> np.ndarray:
