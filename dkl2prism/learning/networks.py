@@ -16,6 +16,12 @@ dimension). Afterwards the standardisation is folded into the first and last lay
 
 so the stored ``nn.Sequential`` maps raw x to raw predicted x+ and the bounds stage relaxes exactly
 the function used for prediction.
+
+Two layouts change what that Sequential contains, not what it is (still Linear/ReLU only, so prediction,
+saving and CROWN are unchanged): ``linear_part`` (:func:`with_linear_part`: the least-squares linear map
+plus an MLP of its residual, carried on pass-through neurons) and one network per output
+(:func:`train_networks_per_output`, joined by :func:`block_diagonal`). Both exist because CROWN's slack
+grows with the ReLUs that are unstable over a cell, and both cut that number (BENCHMARKS.md, 5D).
 """
 
 from __future__ import annotations
