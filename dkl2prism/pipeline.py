@@ -272,10 +272,25 @@ def summary_header(task: Task, model: Any) -> dict[str, Any]:
         "formula": task.formula,
         "system": task.system.name,
         "model": task.model.kind,
+        "network": _network_record(task, model),
         "seed": task.seed,
         "threshold": task.synthesis.threshold,
         "calibration": getattr(model, "calibration_summary", lambda: {})(),
     }
+
+
+def _network_record(task: Task, model: Any) -> dict[str, Any] | None:
+    """Layer sizes of the (first action's) network as stored, and how it was built (None for a plain GP).
+    A pretrained model's build settings are not known from the task, so only its sizes are recorded."""
+    from dkl2prism.learning.networks import layer_sizes
+
+    nets = [ap.network for ap in getattr(model, "actions", ()) if ap.network is not None]
+    if not nets:
+        return None
+    rec: dict[str, Any] = {"sizes": layer_sizes(nets[0])}
+    if not task.model.pretrained:
+        rec.update(layout=task.model.networks, linear_part=task.model.linear_part, hidden=list(task.model.hidden))
+    return rec
 
 
 def write_json(path: Path, obj: Any) -> None:

@@ -147,6 +147,7 @@ def test_run_writes_summary_with_all_fields(tiny_run: Path) -> None:
     assert s["timings_s"]["relaxation"] == 0.0  # plain GP: no network to relax
     assert s["timings_s"]["total"] >= s["timings_s"]["learn"]
     assert s["model"] == "gp" and s["spec"] == "tiny" and s["seed"] == 0
+    assert s["network"] is None  # plain GP
     assert s["refinements"] == []
     assert s["final"] == {k: s[k] for k in ("cells", "states", "q_yes", "q_no", "q_maybe")}
 
