@@ -21,7 +21,13 @@ from dkl2prism.config import ModelConfig, task_from_dict
 from dkl2prism.data import simulate, split_for_task
 from dkl2prism.errors import ConfigError
 from dkl2prism.learning import load_model, train_model
-from dkl2prism.learning.networks import block_diagonal, train_networks, train_networks_per_output, with_linear_part
+from dkl2prism.learning.networks import (
+    block_diagonal,
+    build_sequential,
+    train_networks,
+    train_networks_per_output,
+    with_linear_part,
+)
 from dkl2prism.pipeline import _network_record
 from dkl2prism.systems import load_system
 
@@ -30,15 +36,7 @@ ROOT = Path(__file__).resolve().parents[1]
 
 def _random_net(sizes: list[int], seed: int) -> nn.Sequential:
     torch.manual_seed(seed)
-    mods: list[nn.Module] = []
-    for i, (a, b) in enumerate(zip(sizes[:-1], sizes[1:])):
-        mods.append(nn.Linear(a, b, dtype=torch.float64))
-        if i < len(sizes) - 2:
-            mods.append(nn.ReLU())
-    net = nn.Sequential(*mods)
-    for p in net.parameters():
-        p.requires_grad_(False)
-    return net
+    return build_sequential(sizes)  # PyTorch's default initialisation: random weights
 
 
 @pytest.fixture(scope="module")
