@@ -67,7 +67,7 @@ def main() -> None:
     rep = Reporter()
     cb = pl.bound_posteriors(model, P, tuple(rels))
     imdp = pl.abstract(task, P, cb, rep)
-    tables, _ = pl.synthesize_round(task, P, imdp, pl.make_dfa(task), rep)
+    tables, _, _ = pl.synthesize_round(task, P, imdp, pl.make_dfa(task), rep)
     q = pl.classify(task, tables)
     print(f"with sampled (unsound) network boxes: {imdp.n_transitions:,} transitions, Q^yes {100 * q['q_yes']:.2f} %, "
           f"Q^no {100 * q['q_no']:.2f} %, Q^? {100 * q['q_maybe']:.2f} % ({time.perf_counter() - t0:.0f} s)")

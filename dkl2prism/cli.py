@@ -71,10 +71,11 @@ def build_parser() -> argparse.ArgumentParser:
     c = sub.add_parser("check", help="run the robust LTLf query with Storm on an existing IMDP file",
                        description="Read an IMDP (DRN with double-interval values, or a PRISM .tra with .lab and .sta "
                                    "beside it) whose state labels carry the formula's propositions; report the "
-                                   "robust lower/upper satisfaction probabilities.")
+                                   "certified robust lower/upper satisfaction probabilities and the optimality gap.")
     c.add_argument("file", help="IMDP file: .drn, or .tra (with .lab and .sta beside it)")
     c.add_argument("--formula", required=True, help="LTLf formula over the file's state labels, e.g. 'G(!b) & F(a)'")
-    c.add_argument("--precision", type=float, default=1e-6, help="Storm value-iteration precision")
+    c.add_argument("--precision", type=float, default=1e-6,
+                   help="below this a state counts as having no guarantee (default 1e-6); the bounds are certified")
     c.add_argument("--json", metavar="FILE", help="write per-state results as JSON")
 
     v = sub.add_parser("validate", help="simulate the true system under the controller and compare with [p_lo, p_hi]",

@@ -93,12 +93,20 @@ class AbstractionConfig:
 
 
 NO_GUARANTEE_ACTIONS = ("storm", "lowest")
+SYNTHESIS_ENGINES = ("certified", "storm")
 
 
 @dataclass(frozen=True)
 class SynthesisConfig:
     threshold: float = 0.95  # Q^yes: p̌ ≥ threshold; Q^no: p̂ < threshold
-    precision: float = 1e-6  # Storm's value-iteration precision
+    # A state counts as having no guarantee below this (the "lowest" rule, the (p̌≈0) column); with engine
+    # "storm" also Storm's value-iteration precision.
+    precision: float = 1e-6
+    # "certified": Storm's strategy at storm_precision, improved until no action improves any product state
+    # by more than 1e-10, with certified p̌, p̂ and p* (synthesis/certified.py); "storm": Storm's strategy at
+    # `precision`, kept as it is (its p̌, p̂, p* still certified).
+    engine: str = "certified"
+    storm_precision: float = 1e-3  # Storm's precision for the strategy the "certified" engine starts from
     # Which action the strategy takes where no action guarantees anything (the robust optimum p̌* ≤ precision;
     # synthesis/storm.py: lowest_rows_where_hopeless): "storm" = the action Storm's scheduler returns; "lowest" = the
     # lowest-index action, the rule of the paper's tool (its value iteration keeps the first of tied actions).
@@ -376,6 +384,11 @@ def task_from_dict(raw: dict[str, Any], path: Path) -> Task:
         raise ConfigError(f"synthesis.threshold must be in (0, 1], got {synthesis.threshold}")
     if not 0 < synthesis.precision < 1:
         raise ConfigError(f"synthesis.precision must be in (0, 1), got {synthesis.precision}")
+    if synthesis.engine not in SYNTHESIS_ENGINES:
+        raise ConfigError(f"synthesis.engine must be one of {', '.join(map(repr, SYNTHESIS_ENGINES))}, "
+                          f"got {synthesis.engine!r}")
+    if isinstance(synthesis.storm_precision, bool) or not 0 < synthesis.storm_precision < 1:
+        raise ConfigError(f"synthesis.storm_precision must be in (0, 1), got {synthesis.storm_precision}")
     if synthesis.no_guarantee_action not in NO_GUARANTEE_ACTIONS:
         raise ConfigError(f"synthesis.no_guarantee_action must be one of {', '.join(map(repr, NO_GUARANTEE_ACTIONS))}, "
                           f"got {synthesis.no_guarantee_action!r}")

@@ -172,17 +172,24 @@ def make_dfa(task: Task) -> Any:
 
 def synthesize_round(
     task: Task, partition: Partition, imdp: IMDP, dfa: Any, rep: Reporter
-) -> tuple[StrategyTables, int]:
-    """Product with the DFA, Storm's robust strategy, p̌ and p̂ per product state."""
+) -> tuple[StrategyTables, int, dict[str, Any]]:
+    """Product with the DFA, Storm's robust strategy (improved and certified), p̌ and p̂ per product state,
+    and the synthesis record of summary.json (method, certified, optimality gap, ...)."""
     from dkl2prism.spec import build_product
     from dkl2prism.synthesis import synthesize
 
+    cfg = task.synthesis
     with rep.stage("product", "product IMDP × DFA"):
         product = build_product(imdp, dfa)
     rep.debug(f"product: {product.n_states} states")
-    with rep.stage("synthesis", f"Storm robust synthesis (precision {task.synthesis.precision:g})"):
-        result = synthesize(product, precision=task.synthesis.precision, progress=rep.progress("synthesis"),
-                            no_guarantee_action=task.synthesis.no_guarantee_action)
+    what = ("Storm robust synthesis, improved and certified" if cfg.engine == "certified"
+            else f"Storm robust synthesis (precision {cfg.precision:g}), certified evaluation")
+    with rep.stage("synthesis", what):
+        result = synthesize(product, precision=cfg.precision, progress=rep.progress("synthesis"),
+                            no_guarantee_action=cfg.no_guarantee_action, engine=cfg.engine,
+                            storm_precision=cfg.storm_precision if cfg.engine == "certified" else None)
+    record = result.record()
+    report_synthesis(record, rep)
     strategy, p_lo, p_hi = result.dense_tables(product, partition.n_cells, dfa.n_states)
     # Pairs whose DFA state has already decided the run are merged into the accept/reject sinks of
     # the product; their values are exact: 1 once accepted, 0 once rejected.
@@ -192,7 +199,21 @@ def synthesize_round(
     p_lo[:, acc], p_hi[:, acc] = 1.0, 1.0
     p_lo[:, rej], p_hi[:, rej] = 0.0, 0.0
     strategy = np.where(np.isnan(p_lo), NO_ACTION, strategy).astype(np.int64)
-    return strategy_tables(task, partition, dfa, strategy, p_lo, p_hi), int(product.n_states)
+    return strategy_tables(task, partition, dfa, strategy, p_lo, p_hi), int(product.n_states), record
+
+
+def report_synthesis(record: dict[str, Any], rep: Reporter) -> None:
+    """One line on what synthesis certified; a loud warning where it could not."""
+    if record["certified"]:
+        rep.info(f"  synthesis: certified; optimality gap p* - p_lo over the cells: max "
+                 f"{record['optimality_gap_max']:.2e}, mean {record['optimality_gap_mean']:.2e}; "
+                 f"{record['strategy_iterations']} strategy iteration(s) from Storm's strategy at precision "
+                 f"{record['storm_precision']:g}")
+    else:
+        rep.warn("!" * 78)
+        rep.warn(f"synthesis NOT certified: {record['method']}. p_lo and p_hi come from value iteration that "
+                 "stopped early; they err on the safe side but have no error bound.")
+        rep.warn("!" * 78)
 
 
 def strategy_tables(task: Task, partition: Partition, dfa: Any, strategy: np.ndarray, p_lo: np.ndarray,
@@ -246,7 +267,7 @@ def classify(task: Task, tables: StrategyTables) -> dict[str, float]:
 
 
 def round_summary(task: Task, partition: Partition, imdp: IMDP, tables: StrategyTables, product_states: int,
-                  dfa: Any, timings: dict[str, float]) -> dict[str, Any]:
+                  dfa: Any, timings: dict[str, float], synthesis: dict[str, Any] | None = None) -> dict[str, Any]:
     terminal = terminal_propositions(dfa)
     term_idx = [partition.propositions.index(p) for p in terminal if p in partition.propositions]
     in_terminal = np.isin(partition.label, term_idx)
@@ -260,6 +281,8 @@ def round_summary(task: Task, partition: Partition, imdp: IMDP, tables: Strategy
         "product_states": product_states,
     }
     s.update(classify(task, tables))
+    if synthesis is not None:
+        s["synthesis"] = dict(synthesis)
     s["timings_s"] = {k: round(v, 3) for k, v in timings.items()}
     return s
 

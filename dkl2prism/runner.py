@@ -333,13 +333,17 @@ def _abstract_and_solve(task: Task, rd: Any, rep: Reporter, model: Any, partitio
             arrays, meta = rd.load_stage("synthesis", synth_key)
         tables = pl.strategy_tables(task, partition, dfa, arrays["strategy"], arrays["p_lo"], arrays["p_hi"])
         n_product = int(meta["product_states"])
+        record = meta.get("synthesis")
+        if record is not None:
+            pl.report_synthesis(record, rep)
     else:
-        tables, n_product = pl.synthesize_round(task, partition, imdp, dfa, rep)
+        tables, n_product, record = pl.synthesize_round(task, partition, imdp, dfa, rep)
         rd.save_stage("synthesis", synth_key, {"strategy": tables.strategy, "p_lo": tables.p_lo,
-                                               "p_hi": tables.p_hi}, {"product_states": n_product})
+                                               "p_hi": tables.p_hi}, {"product_states": n_product,
+                                                                      "synthesis": record})
     timings["product"] = rep.timings.get("product", 0.0) - before.get("product", 0.0)
     timings["synthesis"] = rep.timings.get("synthesis", 0.0) - before.get("synthesis", 0.0)
-    summary = pl.round_summary(task, partition, imdp, tables, n_product, dfa, timings)
+    summary = pl.round_summary(task, partition, imdp, tables, n_product, dfa, timings, record)
     rep.info(f"  round {index}: {summary['states']} states, Q^yes {100 * summary['q_yes']:.2f} %, "
              f"Q^no {100 * summary['q_no']:.2f} %, Q^? {100 * summary['q_maybe']:.2f} %")
     return pl.Round(index, partition, cb, relaxations, imdp, tables, summary)
@@ -410,17 +414,25 @@ def _file_digest(path: Path | None) -> str | None:
 def print_summary_table(summary: dict[str, Any]) -> str:
     rows = [("initial", summary)] + [(f"refinement {i + 1}", r) for i, r in enumerate(summary.get("refinements", []))]
     head = (f"{'round':<14}{'cells':>8}{'states':>8}{'product':>9}{'Q^yes %':>9}{'Q^no %':>9}{'Q^? %':>9}"
-            f"{'(p̌≈0)':>8}{'time s':>9}")
+            f"{'(p̌≈0)':>8}{'gap max':>10}{'time s':>9}")
     lines = [f"task {summary.get('spec')}  model {summary.get('model')}  formula {summary.get('formula')}", head,
              "-" * len(head)]
     for name, r in rows:
         t = sum(v for k, v in r.get("timings_s", {}).items() if k not in ("total", "learn", "product_and_synthesis"))
         none = f"{100 * r['q_maybe_no_guarantee']:.2f}" if "q_maybe_no_guarantee" in r else "–"  # older runs
+        syn = r.get("synthesis") or {}
+        if not syn:
+            gap = "–"  # older runs
+        elif not syn.get("certified"):
+            gap = "NOT CERT"
+        else:
+            gap = f"{syn['optimality_gap_max']:.1e}"
         lines.append(f"{name:<14}{r['cells']:>8}{r['states']:>8}{r['product_states']:>9}{100 * r['q_yes']:>9.2f}"
-                     f"{100 * r['q_no']:>9.2f}{100 * r['q_maybe']:>9.2f}{none:>8}{t:>9.1f}")
+                     f"{100 * r['q_no']:>9.2f}{100 * r['q_maybe']:>9.2f}{none:>8}{gap:>10}{t:>9.1f}")
     tt = summary.get("timings_s", {})
     lines.append(f"learning {tt.get('learn', 0):.1f} s, total {tt.get('total', 0):.1f} s; (p̌≈0): the part of Q^? "
-                 "where no action guarantees anything")
+                 "where no action guarantees anything; gap max: the largest p* - p̌ over the cells, p* a certified "
+                 "upper bound of what any strategy can guarantee")
     return "\n".join(lines)
 
 
@@ -468,13 +480,21 @@ def check_file(path: Path, formula: str, precision: float, json_out: Path | None
     else:
         raise Dkl2PrismError(f"{path}: unknown IMDP file type '{path.suffix}'; give a .drn or .tra file")
     res = check_imdp(imdp, formula, precision=precision)
-    lo, hi = np.asarray(res.cell_p_lo), np.asarray(res.cell_p_hi)
+    lo, hi, star = np.asarray(res.cell_p_lo), np.asarray(res.cell_p_hi), np.asarray(res.cell_p_star)
+    record = res.record()
+    if record["certified"]:
+        cert = (f"synthesis: {record['method']}; optimality gap p* - p_lo max {record['optimality_gap_max']:.2e}, "
+                f"mean {record['optimality_gap_mean']:.2e}; {record['strategy_iterations']} strategy iteration(s), "
+                f"Storm precision {record['storm_precision']:g}")
+    else:
+        cert = f"synthesis NOT certified: {record['method']}"
     lines = [f"{path}: {imdp.n_states} states, {imdp.n_rows} choices, {imdp.n_transitions} transitions",
              f"formula {formula}: over the {len(lo)} non-special states p_lo in [{np.nanmin(lo):.6f}, "
-             f"{np.nanmax(lo):.6f}], p_hi in [{np.nanmin(hi):.6f}, {np.nanmax(hi):.6f}]"]
+             f"{np.nanmax(lo):.6f}], p_hi in [{np.nanmin(hi):.6f}, {np.nanmax(hi):.6f}]", cert]
     if imdp.n_states <= 20:
         for s in range(len(lo)):
-            lines.append(f"  state {s}: [{lo[s]:.6f}, {hi[s]:.6f}]")
+            lines.append(f"  state {s}: [{lo[s]:.6f}, {hi[s]:.6f}], p* {star[s]:.6f}")
     if json_out is not None:
-        pl.write_json(json_out, {"p_lo": lo, "p_hi": hi, "action": np.asarray(res.cell_action)})
+        pl.write_json(json_out, {"p_lo": lo, "p_hi": hi, "p_star": star, "action": np.asarray(res.cell_action),
+                                 "synthesis": record})
     return "\n".join(lines)

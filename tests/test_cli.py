@@ -335,6 +335,9 @@ def test_check_hand_written_drn(capsys: pytest.CaptureFixture[str], tmp_path: Pa
     assert rc == 0, err
     res = json.loads((tmp_path / "r.json").read_text())
     assert res["p_lo"][0] == pytest.approx(1.0, abs=1e-5) and res["p_hi"][0] == pytest.approx(1.0, abs=1e-5)
+    # the same engine and record as `run` (issue 12): certified, with the optimality gap
+    assert res["synthesis"]["certified"] is True and res["p_star"][0] >= res["p_lo"][0]
+    assert "optimality gap" in out and "certified" in out
 
 
 def test_check_malformed_drn_line(capsys: pytest.CaptureFixture[str], tmp_path: Path) -> None:

@@ -33,13 +33,11 @@ def hopeless_world():
 
 
 @needs_mona
-@pytest.mark.parametrize("certified", [True, False])
-def test_lowest_index_only_where_hopeless_by_hand(certified, monkeypatch):
-    if not certified:  # p̌, p̂ by Storm's iteration on the strategy's own model instead of policy iteration
-        monkeypatch.setattr("dkl2prism.synthesis.storm.CERTIFY_MAX_STATES", 0)
+@pytest.mark.parametrize("engine", ["certified", "storm"])
+def test_lowest_index_only_where_hopeless_by_hand(engine):
     product = build_product(hopeless_world(), ltlf_to_dfa("G(!b) & F(a)", ("a", "b", "c")))
-    storm = synthesize(product, precision=1e-9)
-    lowest = synthesize(product, precision=1e-9, no_guarantee_action="lowest")
+    storm = synthesize(product, precision=1e-9, engine=engine)
+    lowest = synthesize(product, precision=1e-9, no_guarantee_action="lowest", engine=engine)
     cell = product.initial_state_of_cell
     down = product.action_names.index("down")
     # cells 0 and 4 have a guarantee (0.3 and 1): both rules keep the action that gives it
@@ -78,16 +76,14 @@ def test_rows_changed_only_at_flagged_states():
 
 
 @needs_mona
-@pytest.mark.parametrize("seed,certified", [(0, True), (1, True), (2, False)])
-def test_lowest_rule_keeps_p_lo_and_its_bounds_are_sound(seed, certified, monkeypatch):
-    """p̌ of the new strategy is within the precision of Storm's strategy's everywhere (the proof in
+@pytest.mark.parametrize("seed,engine", [(0, "certified"), (1, "certified"), (2, "storm")])
+def test_lowest_rule_keeps_p_lo_and_its_bounds_are_sound(seed, engine):
+    """p̌ of the new strategy is within the precision of the kept strategy's everywhere (the proof in
     lowest_rows_where_hopeless), and its p̌/p̂ bracket the reference values of that strategy."""
-    if not certified:
-        monkeypatch.setattr("dkl2prism.synthesis.storm.CERTIFY_MAX_STATES", 0)
     imdp = random_imdp(200, 4, 6, seed, width=0.9)
     product = build_product(imdp, ltlf_to_dfa("G(!b) & F(a) & F(c)", imdp.propositions))
-    storm = synthesize(product, precision=1e-9)
-    lowest = synthesize(product, precision=1e-9, no_guarantee_action="lowest")
+    storm = synthesize(product, precision=1e-9, engine=engine)
+    lowest = synthesize(product, precision=1e-9, no_guarantee_action="lowest", engine=engine)
     opt = reachability(product, [product.accept]).values
     assert np.all(lowest.p_lo >= storm.p_lo - 2e-8)
     hopeless = opt <= 1e-9
@@ -95,6 +91,23 @@ def test_lowest_rule_keeps_p_lo_and_its_bounds_are_sound(seed, certified, monkey
     ref_lo, _ref_hi, ref_no_fail = _reference_bounds(product, lowest.strategy)
     assert np.all(lowest.p_lo <= ref_lo + 1e-9)
     assert np.all(lowest.p_hi >= ref_no_fail - 1e-9)
+
+
+def test_config_engine_keys(tmp_path):
+    assert SynthesisConfig().engine == "certified" and SynthesisConfig().storm_precision == 1e-3
+    base = 'name = "t"\nsystem = "sys2d"\nformula = "F(a)"\n[regions]\na = [[[-0.5, 0.5], [-0.5, 0.5]]]\n'
+    spec = tmp_path / "t.toml"
+    spec.write_text(base + '[synthesis]\nengine = "storm"\nstorm_precision = 1e-4\n')
+    task = load_task(spec)
+    assert task.synthesis.engine == "storm" and task.synthesis.storm_precision == 1e-4
+    for bad, match in (('engine = "vi"', "synthesis.engine must be one of 'certified', 'storm'"),
+                       ("storm_precision = 0", "synthesis.storm_precision must be in"),
+                       ("storm_precision = 1.5", "synthesis.storm_precision must be in")):
+        spec.write_text(base + f"[synthesis]\n{bad}\n")
+        with pytest.raises(ConfigError, match=match):
+            load_task(spec)
+    with pytest.raises(ConfigError, match="engine"):
+        synthesize(None, engine="vi")  # type: ignore[arg-type]
 
 
 def test_config_rejects_an_unknown_rule(tmp_path):

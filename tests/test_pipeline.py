@@ -28,7 +28,7 @@ FIXTURES = Path(__file__).resolve().parent / "fixtures"
 TINY = FIXTURES / "tiny.toml"
 TINY_DATA = FIXTURES / "tiny_data.toml"
 ROUND_FIELDS = ("cells", "states", "imdp_states", "actions", "transitions", "product_states", "q_yes", "q_no",
-                "q_maybe", "q_maybe_no_guarantee", "timings_s")
+                "q_maybe", "q_maybe_no_guarantee", "synthesis", "timings_s")
 ROUND_TIMINGS = ("relaxation", "posterior_bounds", "transitions", "product", "synthesis")
 IN_A = np.array([0.1, -0.2])  # region a = [-0.5, 0.5]²
 IN_B = np.array([1.5, 1.25])  # region b = [1, 2]²
@@ -150,6 +150,12 @@ def test_run_writes_summary_with_all_fields(tiny_run: Path) -> None:
     assert s["network"] is None  # plain GP
     assert s["refinements"] == []
     assert s["final"] == {k: s[k] for k in ("cells", "states", "q_yes", "q_no", "q_maybe")}
+    syn = s["synthesis"]  # issue 12: the engine's record, per round
+    assert set(syn) >= {"method", "certified", "optimality_gap_max", "optimality_gap_mean", "strategy_iterations",
+                        "storm_precision"}
+    assert syn["certified"] is True and "strategy improvement" in syn["method"]
+    assert 0.0 <= syn["optimality_gap_mean"] <= syn["optimality_gap_max"] <= 1.0
+    assert syn["storm_precision"] == 1e-3 and syn["strategy_iterations"] >= 1
 
 
 def test_run_writes_imdp_files_and_plots(tiny_run: Path) -> None:

@@ -153,7 +153,7 @@ def tiny() -> tuple[Any, Any, Any]:
     cb = pl.bound_posteriors(model, P, None)
     imdp = pl.abstract(task, P, cb, Reporter(quiet=True))
     dfa = pl.make_dfa(task)
-    tables, _ = pl.synthesize_round(task, P, imdp, dfa, Reporter(quiet=True))
+    tables, _, _ = pl.synthesize_round(task, P, imdp, dfa, Reporter(quiet=True))
     round0 = pl.Round(0, P, cb, None, imdp, tables, {})
     return task, model, round0
 

@@ -133,8 +133,10 @@ def test_chunking_does_not_change_the_result(monkeypatch: pytest.MonkeyPatch) ->
     monkeypatch.setattr(crown, "_SPLIT_CHUNK_SUBBOXES", 13)  # 2 boxes per call, the last call partial
     monkeypatch.setattr(crown, "_SPLIT_CHUNK_BOXES", 5)
     got = relax_network_split(net, lo, hi, [2, 3, 1])
-    np.testing.assert_array_equal(got.out_lo, ref.out_lo)
-    np.testing.assert_array_equal(got.out_hi, ref.out_hi)
+    # The same sums, but over other batch shapes: the matrix products may take other BLAS kernels and differ in
+    # the last bit (seen: 1 ulp in 1 of 74 bounds, 2026-12-17), each still rounded outwards by CROWN itself.
+    np.testing.assert_allclose(got.out_lo, ref.out_lo, rtol=4e-16, atol=1e-17)
+    np.testing.assert_allclose(got.out_hi, ref.out_hi, rtol=4e-16, atol=1e-17)
     empty = relax_network_split(net, np.zeros((0, 3)), np.zeros((0, 3)), [2, 2, 2])
     assert empty.n_boxes == 0 and empty.out_lo.shape == (0, 2)
 

@@ -281,7 +281,7 @@ def test_changing_precision_reuses_learning_posterior_and_imdp(capsys: pytest.Ca
     assert "[learn] learning: cached" in log
     assert "[posterior_bounds] posterior mean/variance bounds: cached" in log  # reused
     assert "[transitions] transition intervals: cached" in log
-    assert "[synthesis] Storm robust synthesis (precision 1e-05) ..." in log
+    assert "[synthesis] Storm robust synthesis, improved and certified ..." in log  # recomputed
     assert (out / "imdp.drn").read_bytes() == (baseline / "imdp.drn").read_bytes()
 
 

@@ -168,7 +168,8 @@ def test_line_world_values_by_hand():
     for s in np.flatnonzero(result.pair_cell >= 0):
         assert table[result.pair_cell[s], result.pair_dfa[s]] == result.strategy[s]
     assert result.strategy[:4].tolist() == [-1, -1, -1, -1]
-    assert result.timings.total_s >= result.timings.strategy_s >= 0
+    assert result.timings.total_s >= result.timings.storm_s >= 0
+    assert result.certified and np.all(result.cell_p_star >= result.cell_p_lo)
 
 
 # -- Storm against the reference on random models --------------------------------------------------------
@@ -309,10 +310,22 @@ def test_umb_builder_gives_the_same_model_and_results():
 
 @needs_mona
 @pytest.mark.parametrize("builder", ["memory", "umb"])
-def test_bounds_stay_sound_when_value_iteration_stops_early(builder):
+def test_uncertified_fallback_is_sound_in_direction_and_marked(builder, monkeypatch):
+    """Where the certified engine cannot run (memory), Storm's early-stopped value iteration gives the bounds:
+    sound in direction (both approach from below) but loose, and the result says it is not certified."""
+    from dkl2prism.synthesis import certified as engine
+
+    def out_of_memory(*_args, **_kwargs):
+        raise MemoryError
+
     imdp = random_imdp(150, 3, 8, 5, width=0.8)
     product = build_product(imdp, ltlf_to_dfa("G(!b) & F(a) & F(c)", imdp.propositions))
-    coarse = synthesize(product, precision=1e-2, builder=builder)
+    monkeypatch.setattr(engine, "certified_synthesis", out_of_memory)
+    with pytest.warns(UserWarning, match="NOT certified|no error bound"):
+        coarse = synthesize(product, precision=1e-2, builder=builder)
+    assert not coarse.certified and "NOT certified" in coarse.method
+    assert coarse.record()["certified"] is False and coarse.record()["optimality_gap_max"] is None
+    assert np.all(np.isnan(coarse.p_star))
     ref_lo, _, ref_no_fail = _reference_bounds(product, coarse.strategy)
     assert np.all(coarse.p_lo <= ref_lo + 1e-9)
     assert np.all(coarse.p_hi >= ref_no_fail - 1e-9)

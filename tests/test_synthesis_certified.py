@@ -116,12 +116,10 @@ def test_refuses_zero_lower_bounds_and_choices():
 
 @pytest.mark.skipif(__import__("shutil").which("mona") is None, reason="mona is not installed")
 @pytest.mark.parametrize("seed", [0, 1])
-def test_synthesis_certified_and_storm_paths_are_both_sound(monkeypatch, seed):
-    """Small products take the certified policy iteration for p̌ and p̂, large ones Storm's value iteration:
-    same strategy, both bounds on the right side of a converged reference, certified at least as tight up
-    to its shift."""
+def test_synthesis_certified_and_storm_engines_are_both_sound(seed):
+    """Both engines (Storm's strategy improved, Storm's strategy kept): p̌ and p̂ on the right side of a
+    converged reference, p* above the optimum; the improved strategy is at least as good and near-optimal."""
     from dkl2prism.spec import build_product, ltlf_to_dfa
-    from dkl2prism.synthesis import storm
     from dkl2prism.synthesis.storm import _strategy_rows, synthesize
 
     rng = np.random.default_rng(seed)
@@ -154,14 +152,18 @@ def test_synthesis_certified_and_storm_paths_are_both_sound(monkeypatch, seed):
     )
     product = build_product(imdp, ltlf_to_dfa("G(!b) & F(a)", imdp.propositions))
     certified = synthesize(product, precision=1e-8)
-    monkeypatch.setattr(storm, "CERTIFY_MAX_STATES", 0)
-    by_storm = synthesize(product, precision=1e-8)
-    np.testing.assert_array_equal(certified.strategy, by_storm.strategy)
-    strategy_rows = _strategy_rows(product, certified.strategy)
-    ref_lo = reachability(product, [product.accept], nature="min", strategy_rows=strategy_rows, tol=1e-14).values
-    ref_fail = reachability(product, product.fail_states, nature="min", strategy_rows=strategy_rows, tol=1e-14).values
+    by_storm = synthesize(product, precision=1e-8, engine="storm")
+    optimum = reachability(product, [product.accept], tol=1e-14).values
     for result in (certified, by_storm):
+        strategy_rows = _strategy_rows(product, result.strategy)
+        ref_lo = reachability(product, [product.accept], nature="min", strategy_rows=strategy_rows, tol=1e-14).values
+        ref_fail = reachability(product, product.fail_states, nature="min", strategy_rows=strategy_rows,
+                                tol=1e-14).values
+        assert result.certified
         assert np.all(result.p_lo <= ref_lo + 1e-9)
         assert np.all(result.p_hi >= 1 - ref_fail - 1e-9)
-    assert np.all(certified.p_lo >= by_storm.p_lo - 1e-6)
-    assert np.max(np.abs(certified.p_lo - ref_lo)) < 1e-5
+        assert np.all(result.p_star >= optimum - 1e-9)
+        assert np.max(np.abs(result.p_lo - ref_lo)) < 1e-6
+    # the improved strategy is at least as good as Storm's everywhere, and within 1e-6 of the optimum
+    assert np.all(certified.p_lo >= by_storm.p_lo - 1e-8)
+    assert np.max(optimum - certified.p_lo) < 1e-6

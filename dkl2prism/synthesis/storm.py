@@ -1,21 +1,28 @@
-"""Robust strategy synthesis and the bounds p̌, p̂ with Storm, on the product IMDP × DFA, in memory.
+"""Robust strategy synthesis and the bounds p̌, p̂, p* on the product IMDP × DFA, in memory.
 
-Three value iterations (storm.md):
-1. strategy: Pmax=? [F "accept"] with ROBUST resolution (controller maximises, the intervals minimise),
-   with a memoryless deterministic scheduler;
-2. p̌: with that strategy fixed, min over the intervals of P(F accept). "truncated" is not "accept", so it
-   counts as a failure;
-3. p̂: with the strategy fixed, 1 − min over the intervals of P(F fail), fail = {reject, outside}; since
-   P(F accept) ≤ 1 − P(F fail) for every resolution, p̂ ≥ max over the intervals of P(F accept ∪ truncated).
-Storm's robust value iteration approaches each of these minima from below and stops on a precision test,
-so 2. under-approximates p̌ and 3. over-approximates p̂: both stay sound when it stops early.
+The strategy is Storm's: Pmax=? [F "accept"] with ROBUST resolution (controller maximises, the intervals
+minimise) and a memoryless deterministic scheduler, computed at ``storm_precision`` (coarse pays: Storm's
+value iteration creeps up through the cycles the adversary keeps mass in, ≈ 10⁴ sweeps on the demo at
+1e-6). :mod:`dkl2prism.synthesis.certified` then improves that strategy until no action improves any state
+by more than its switch tolerance, and certifies, per product state:
+- p̌: a lower bound of min over the intervals of P(F accept) under the strategy ("truncated" is not
+  "accept", so it counts as a failure);
+- p̂: 1 − a lower bound of min over the intervals of P(F fail), fail = {reject, outside}; since
+  P(F accept) ≤ 1 − P(F fail) for every resolution, p̂ ≥ max over the intervals of P(F accept ∪ truncated);
+- p*: an upper bound of the robust optimum max over strategies of min over the intervals of P(F accept),
+  so p* − p̌ bounds how far the strategy is from the best that any strategy can guarantee.
+Every one of them is checked in floating point (certified.py); none is the output of an iteration that
+stopped early. ``engine="storm"`` keeps Storm's strategy at ``precision`` unchanged (its bounds are still
+certified). If the certified engine cannot run (memory), Storm's early-stopped value iteration gives the
+bounds instead, marked ``certified = False`` and reported.
 
 Zero lower bounds: Storm refuses unbounded reachability on interval models with a [0, u] entry ("requires
 graph-preservation"). :func:`lump_zero_lower_bounds` replaces, in each row, the [0, u] entries by one entry
-to the "truncated" sink with [δ, min(1, Σ u)], δ = min(ε, 1 − Σ kept lower) (storm.md). Every distribution of
-the old row maps to one of the new row with the same mass on the kept successors, except that mass moved to
-"truncated" (and, when the old lump carried less than δ, up to δ taken from the kept successors' slack). As
-"truncated" is a failure for p̌ and a success for p̂, this can only lower p̌ and raise p̂: both stay sound.
+to the "truncated" sink with [δ, min(1, Σ u)], δ = min(ε, 1 − Σ kept lower) (docs: soundness). Every
+distribution of the old row maps to one of the new row with the same mass on the kept successors, except
+that mass moved to "truncated" (and, when the old lump carried less than δ, up to δ taken from the kept
+successors' slack). As "truncated" is a failure for p̌ and a success for p̂, this can only lower p̌ and raise
+p̂: both stay sound. p* is checked on the product as given (its certificate needs no positive lower bound).
 """
 
 from __future__ import annotations
@@ -40,10 +47,12 @@ from dkl2prism.spec.dfa import ltlf_to_dfa
 from dkl2prism.spec.product import Product, build_product
 
 DEFAULT_PRECISION = 1e-6
+# Storm's precision for the strategy the engine starts from: on the demo product 0.21 s at 1e-3 against
+# 34.5 s at 1e-6, and the improved strategy is the same either way (BENCHMARKS.md)
+DEFAULT_STORM_PRECISION = 1e-3
+ENGINES = ("certified", "storm")
 BUILD_CHUNK_ENTRIES = 1 << 20  # entries handed to Storm's matrix builder per call (bounds the Python temporaries)
-# p̌ and p̂ by certified policy iteration (sparse direct solves) up to these sizes, Storm's iteration above
-CERTIFY_MAX_STATES = 20_000
-CERTIFY_MAX_TRANSITIONS = 2_000_000
+UMB_FROM_TRANSITIONS = 1_000_000  # builder "auto": Storm's binary importer from this size (≈ 10× faster)
 LUMP_EPSILON = 1e-12  # δ of the lumped edge: the mass the adversary must then send to "truncated" each step
 
 Progress = Callable[[str], None]
@@ -52,23 +61,27 @@ Progress = Callable[[str], None]
 @dataclass(frozen=True)
 class SynthesisTimings:
     build_s: float  # product → Storm model
-    strategy_s: float  # robust Pmax with scheduler
-    lower_s: float  # p̌ of the fixed strategy
-    upper_s: float  # p̂ of the fixed strategy
+    storm_s: float  # Storm's robust Pmax with scheduler
+    improve_s: float  # strategy improvement (nature's policy iteration per strategy)
+    certify_s: float  # the certificates of p̌ and p̂
+    optimum_s: float  # the certificate of p*
     total_s: float
 
 
 @dataclass(frozen=True)
 class SynthesisResult:
-    """Per product state: the strategy's action (−1 at the sinks) and the bounds [p̌, p̂] on the probability of
-    satisfying φ under it; per cell: the same read at the cell's initial product state."""
+    """Per product state: the strategy's action (−1 at the sinks), the bounds [p̌, p̂] on the probability of
+    satisfying φ under it and p* ≥ the robust optimum; per cell: the same read at the cell's initial
+    product state."""
 
     strategy: np.ndarray  # (n_states,) int64
     p_lo: np.ndarray  # (n_states,) float64
     p_hi: np.ndarray  # (n_states,) float64
+    p_star: np.ndarray  # (n_states,) float64, NaN where not certified
     cell_action: np.ndarray  # (n_cells,) int64
     cell_p_lo: np.ndarray  # (n_cells,)
     cell_p_hi: np.ndarray  # (n_cells,)
+    cell_p_star: np.ndarray  # (n_cells,)
     pair_cell: np.ndarray  # (n_states,) as in the product
     pair_dfa: np.ndarray  # (n_states,)
     n_cells: int
@@ -77,6 +90,30 @@ class SynthesisResult:
     precision: float
     n_lumped_rows: int  # rows whose zero lower bounds were lumped into "truncated"
     timings: SynthesisTimings
+    method: str = "certified"
+    certified: bool = True
+    storm_precision: float = DEFAULT_STORM_PRECISION
+    strategy_iterations: int = 0
+    certificate: dict[str, Any] | None = None  # what the checks did (states moved, shifts)
+
+    def record(self) -> dict[str, Any]:
+        """The ``synthesis`` record of summary.json: method, whether every bound is certified, the
+        optimality gap p* − p̌ over the cells' initial product states (max, mean), strategy iterations and
+        Storm's precision; then what the certificates did."""
+        gap = self.cell_p_star - self.cell_p_lo
+        finite = gap[np.isfinite(gap)]
+        out: dict[str, Any] = {
+            "method": self.method,
+            "certified": bool(self.certified),
+            "optimality_gap_max": float(finite.max()) if finite.size and self.certified else None,
+            "optimality_gap_mean": float(finite.mean()) if finite.size and self.certified else None,
+            "strategy_iterations": int(self.strategy_iterations),
+            "storm_precision": float(self.storm_precision),
+            "precision": float(self.precision),
+        }
+        if self.certificate:
+            out["certificate"] = dict(self.certificate)
+        return out
 
     def table(self, values: np.ndarray, fill: float | int) -> np.ndarray:
         """(n_cells, n_dfa_states) table of a per-product-state array; ``fill`` where no pair was built."""
@@ -168,7 +205,7 @@ def _stormpy() -> Any:
     return stormpy
 
 
-Builder = Literal["memory", "umb"]
+Builder = Literal["auto", "memory", "umb"]
 
 
 def build_storm_model(
@@ -189,12 +226,15 @@ def build_storm_model(
     arrays written as raw binary into a UMB archive (Storm's binary model format: CSR arrays of uint64,
     (lo, hi) float64 pairs, bit-packed labels) in a private temporary directory and read by Storm's C++
     importer; no per-entry Python work (≈10× faster on large models).
-    The label "init" gives the initial states.
+    ``"auto"``: "umb" from UMB_FROM_TRANSITIONS entries, "memory" below. The label "init" gives the initial
+    states.
     """
+    if builder == "auto":
+        builder = "umb" if int(col.shape[0]) >= UMB_FROM_TRANSITIONS else "memory"
     if builder == "umb":
         return _build_via_umb(row_group, row_ptr, col, lo, hi, labels)
     if builder != "memory":
-        raise ConfigError(f"The Storm model builder must be 'memory' or 'umb'. Got {builder!r} instead.")
+        raise ConfigError(f"The Storm model builder must be 'auto', 'memory' or 'umb'. Got {builder!r} instead.")
     stormpy = _stormpy()
     st = stormpy.developer.storage
     interval = stormpy.Interval
@@ -450,80 +490,100 @@ def _strategy_rows(product: Product, strategy: np.ndarray) -> np.ndarray:
     return rows
 
 
+def _targets(product: Product) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(target of p̌, failures of p̂, the absorbing zero states of p̌)."""
+    target = np.array([product.accept], dtype=np.int64)
+    fail = np.sort(product.fail_states)
+    zero = np.array([product.reject, product.outside, product.truncated], dtype=np.int64)
+    return target, fail, zero
+
+
 def evaluate_strategy(
-    product: Product, strategy: np.ndarray, precision: float = DEFAULT_PRECISION, builder: Builder = "memory"
+    product: Product, strategy: np.ndarray, precision: float = DEFAULT_PRECISION, builder: Builder = "auto"
 ) -> tuple[np.ndarray, np.ndarray]:
-    """(p̌, p̂) per product state of a fixed memoryless strategy (action per state), as in :func:`synthesize`."""
+    """Certified (p̌, p̂) per product state of a fixed memoryless strategy (action per state), as in
+    :func:`synthesize`. ``precision`` and ``builder`` are accepted for compatibility and not needed: the
+    bounds come from nature's policy iteration and their certificates, not from Storm."""
+    from dkl2prism.synthesis.bellman import Rows, one_minus_up
+    from dkl2prism.synthesis.certified import certify_lower, evaluate, induced_rows
+
     _check_precision(precision)
     product, _ = lump_zero_lower_bounds(product)
     rows = _strategy_rows(product, strategy)
-    certified = _certified_bounds(product, rows, lambda _msg: None) if product.n_states <= CERTIFY_MAX_STATES else None
-    if certified is not None:
-        return certified[0], certified[1]
-    labels = _labels(product)
-    model = _induced(product, rows, labels, builder)
-    env = _environment(precision)
-    p_lo = np.asarray(_check(model, 'Pmin=? [F "accept"]', "MINIMIZE", env).get_value_vector())
-    p_fail = np.asarray(_check(model, 'Pmin=? [F "fail"]', "MINIMIZE", env).get_value_vector())
-    return p_lo, 1.0 - p_fail
+    full = Rows.of(product)
+    chain = induced_rows(full, rows)
+    target, fail, _ = _targets(product)
+    ev, _ = evaluate(chain, product.n_states, target)
+    lower = certify_lower(chain, product.n_states, target, ev)
+    ev_fail, _ = evaluate(chain, product.n_states, fail, 1.0 - lower.values)
+    upper_fail = certify_lower(chain, product.n_states, fail, ev_fail)
+    return lower.values, one_minus_up(upper_fail.values)
 
 
-def _certified_bounds(product: Product, rows: np.ndarray, say: Progress) -> tuple[np.ndarray, np.ndarray, float] | None:
-    """(p̌, p̂, time after p̌) of the strategy ``rows`` by policy iteration with a certificate
-    (:func:`~dkl2prism.synthesis.reference.certified_min_reachability`), or None where a certificate fails
-    (then Storm's value iteration is used). On the small refined 2D products Storm's iteration from below
-    crawls through cycles the adversary keeps mass in (≈ 70 s, and still up to 8e-3 below the value); policy
-    iteration solves them in < 1 s, and the certificate makes the result a true lower bound."""
-    from dkl2prism.synthesis.reference import certified_min_reachability
-
-    counts = product.row_ptr[rows + 1] - product.row_ptr[rows]
-    if int(counts.sum()) > CERTIFY_MAX_TRANSITIONS:
-        return None
-    offsets = np.cumsum(counts) - counts
-    entries = np.repeat(product.row_ptr[rows] - offsets, counts) + np.arange(int(counts.sum()), dtype=np.int64)
-    induced = IMDP(
-        n_states=product.n_states, action_names=product.action_names,
-        row_group=np.arange(product.n_states + 1, dtype=np.int64), row_action=product.row_action[rows],
-        row_ptr=np.concatenate([[0], np.cumsum(counts)]).astype(np.int64), col=product.col[entries],
-        lo=product.lo[entries], hi=product.hi[entries], propositions=(), labels=(), n_cells=0, check=False,
-    )
-    say("p_lo: strategy fixed, intervals minimise P(F accept) (policy iteration, certified)")
-    lower = certified_min_reachability(induced, np.array([product.accept]))
-    t3 = time.perf_counter()
-    say("p_hi: strategy fixed, 1 - min P(F fail) (policy iteration, certified)")
-    fail = certified_min_reachability(induced, np.sort(product.fail_states))
-    if not (lower.certified and fail.certified):
-        say("certificate failed: falling back to Storm's value iteration")
-        return None
-    return lower.values, 1.0 - fail.values, t3
-
-
-def _check_precision(precision: float) -> None:
+def _check_precision(precision: float, what: str = "precision of synthesis") -> None:
     if isinstance(precision, bool) or not (isinstance(precision, (int, float)) and 0 < precision < 1):
-        raise ConfigError(f"The precision of synthesis must be a number in (0, 1). Got {precision!r} instead.")
+        raise ConfigError(f"The {what} must be a number in (0, 1). Got {precision!r} instead.")
+
+
+def _storm_strategy(model: Any, product: Product, precision: float) -> tuple[np.ndarray, np.ndarray, Any]:
+    """Storm's robust Pmax [F accept]: its scheduler's row per state, its values, the raw result."""
+    result = _check(model, 'Pmax=? [F "accept"]', "ROBUST", _environment(precision), scheduler=True)
+    rows = _scheduler_rows(result.get_scheduler(), product.row_group)
+    return rows, np.asarray(result.get_value_vector(), dtype=np.float64), result
+
+
+def _uncertified_bounds(model: Any, product: Product, rows: np.ndarray, result: Any, changed: bool,
+                        labels: dict[str, np.ndarray], builder: Builder, precision: float
+                        ) -> tuple[np.ndarray, np.ndarray]:
+    """Storm's early-stopped value iteration for (p̌, p̂) of a strategy: sound in direction (each approaches
+    its value from below) but with no error bound. Used only where the certified engine cannot run."""
+    env = _environment(precision)
+    if changed:
+        induced = _induced(product, rows, labels, builder)
+    else:  # Storm's own interval DTMC of its scheduler (keeps state indices; ~50x faster than rebuilding)
+        induced = model.apply_scheduler(result.get_scheduler().to_value_type(_stormpy().Interval), False)
+    p_lo = np.asarray(_check(induced, 'Pmin=? [F "accept"]', "MINIMIZE", env).get_value_vector())
+    p_hi = 1.0 - np.asarray(_check(induced, 'Pmin=? [F "fail"]', "MINIMIZE", env).get_value_vector())
+    return p_lo, p_hi
 
 
 def synthesize(
     product: Product,
     precision: float = DEFAULT_PRECISION,
     progress: Progress | None = None,
-    builder: Builder = "memory",
+    builder: Builder = "auto",
     no_guarantee_action: str = "storm",
+    engine: str = "certified",
+    storm_precision: float | None = None,
 ) -> SynthesisResult:
-    """Robust strategy maximising the worst-case probability of satisfying φ, and its bounds p̌ ≤ p̂.
+    """Robust strategy maximising the worst-case probability of satisfying φ, its certified bounds p̌ ≤ p̂,
+    and a certified upper bound p* of the best any strategy can guarantee (module docstring).
 
-    ``precision`` is Storm's (relative) value-iteration stopping test; the bounds are sound whatever it is,
-    it only sets how tight they are. ``progress`` receives one line per stage. ``builder``: see
-    :func:`build_storm_model`. ``no_guarantee_action``: "storm" keeps Storm's scheduler everywhere;
-    "lowest" takes the lowest-index action where no action guarantees more than ``precision``
-    (:func:`lowest_rows_where_hopeless`).
+    ``engine``: "certified" (Storm's strategy at ``storm_precision``, default 1e-3, improved until no action
+    improves any state by more than 1e-10, far below ``precision``); "storm" (Storm's strategy at
+    ``precision``, unchanged). ``precision``: also the level below which a state counts as having no
+    guarantee. ``progress`` receives one line per stage. ``builder``: see :func:`build_storm_model`
+    ("auto": "umb" from UMB_FROM_TRANSITIONS transitions). ``no_guarantee_action``: "storm" keeps the
+    strategy everywhere; "lowest" takes the lowest-index action where p* ≤ ``precision``, i.e. where no
+    action guarantees more (:func:`lowest_rows_where_hopeless`).
     """
+    from dkl2prism.synthesis.bellman import Rows
+    from dkl2prism.synthesis.certified import certified_synthesis
+
     _check_precision(precision)
+    if engine not in ENGINES:
+        raise ConfigError(f"The synthesis engine must be one of {', '.join(map(repr, ENGINES))}. "
+                          f"Got {engine!r} instead.")
+    if storm_precision is None:
+        storm_precision = DEFAULT_STORM_PRECISION if engine == "certified" else precision
+    _check_precision(storm_precision, "Storm precision")
     if no_guarantee_action not in NO_GUARANTEE_ACTIONS:
         raise ConfigError(f"no_guarantee_action must be one of {', '.join(map(repr, NO_GUARANTEE_ACTIONS))}, "
                           f"got {no_guarantee_action!r}")
     say = progress or (lambda _msg: None)
     t0 = time.perf_counter()
+    original = product
+    full_original = Rows.of(original)  # checks every row: finite intervals that admit a distribution
     product, n_lumped = lump_zero_lower_bounds(product)
     if n_lumped:
         warnings.warn(
@@ -531,6 +591,9 @@ def synthesize(
             "'truncated' (sound for both bounds, but looser)",
             stacklevel=2,
         )
+    full = full_original if product is original else Rows.of(product)
+    if builder == "auto":
+        builder = "umb" if product.n_transitions >= UMB_FROM_TRANSITIONS else "memory"
     labels = _labels(product)
     say(f"building Storm model: {product.n_states} states, {product.n_rows} choices, "
         f"{product.n_transitions} transitions")
@@ -538,48 +601,77 @@ def synthesize(
         product.row_group, product.row_ptr, product.col, product.lo, product.hi, labels, builder
     )
     t1 = time.perf_counter()
-    say("robust Pmax [F accept] with scheduler")
-    env = _environment(precision)
-    result = _check(model, 'Pmax=? [F "accept"]', "ROBUST", env, scheduler=True)
-    rows = _scheduler_rows(result.get_scheduler(), product.row_group)
-    changed = False
-    if no_guarantee_action == "lowest":
-        optimum = np.asarray(result.get_value_vector(), dtype=np.float64)
-        new_rows = lowest_rows_where_hopeless(product, rows, optimum <= precision)
-        changed = bool(np.any(new_rows != rows))
-        say(f"{int(np.sum(new_rows != rows))} states without a guarantee take their lowest-index action")
-        rows = new_rows
-    strategy = product.row_action[rows].copy()
+    say(f"Storm: robust Pmax [F accept] with scheduler (precision {storm_precision:g})")
+    rows, storm_values, storm_result = _storm_strategy(model, product, storm_precision)
     t2 = time.perf_counter()
-    certified = _certified_bounds(product, rows, say) if product.n_states <= CERTIFY_MAX_STATES else None
-    if certified is not None:
-        p_lo, p_hi, t3 = certified[0], certified[1], certified[2]
+    target, fail, zero = _targets(product)
+
+    def lowest_where_hopeless(current: np.ndarray, p_star: np.ndarray) -> np.ndarray:
+        new_rows = lowest_rows_where_hopeless(product, current, p_star <= precision)
+        say(f"{int(np.sum(new_rows != current))} states without a guarantee take their lowest-index action")
+        return new_rows
+
+    improving = engine == "certified"
+    method = (f"Storm robust VI ({storm_precision:g}) + strategy improvement, certified" if improving
+              else f"Storm robust VI ({storm_precision:g}), certified evaluation")
+    certified = True
+    certificate: dict[str, Any] | None = None
+    iterations = 0
+    try:
+        res = certified_synthesis(
+            full, product.row_group, product.n_states, rows, target, fail, zero, storm_values, say,
+            lowest_where_hopeless if no_guarantee_action == "lowest" else None, improve_strategy=improving)
+    except MemoryError:
+        res = None
+    if res is not None:
+        rows, p_lo, p_hi, iterations = res.rows, res.p_lo, res.p_hi, res.strategy_iterations
+        p_star = res.p_star
+        if product is not original:  # p* is checked on the product as given (zero lower bounds and all)
+            from dkl2prism.synthesis.bellman import greedy
+            from dkl2prism.synthesis.certified import certify_optimum_upper
+            p_star = certify_optimum_upper(full_original, original.row_group, original.n_states, target, zero,
+                                           res.p_star, np.ones(original.n_states),
+                                           greedy(full_original, res.p_star).p, res.optimum.shift).values
+        certificate = {
+            "states_lowered_by_check": res.lower.repaired, "states_set_to_zero": res.lower.reset,
+            "states_raised_by_optimum_check": res.optimum.repaired, "states_set_to_one": res.optimum.reset,
+            "shift": res.lower.shift, "states_improved": res.switched,
+        }
+        timing = (res.timings["improve"], res.timings["certify"], res.timings["optimum"])
     else:
-        say("p_lo: strategy fixed, intervals minimise P(F accept)")
-        # the strategy's interval DTMC, made by Storm itself (keeps state indices; ~50x faster than rebuilding)
-        if changed:
-            induced = _induced(product, rows, labels, builder)
-        else:
-            induced = model.apply_scheduler(result.get_scheduler().to_value_type(_stormpy().Interval), False)
-        p_lo = np.asarray(_check(induced, 'Pmin=? [F "accept"]', "MINIMIZE", env).get_value_vector())
-        t3 = time.perf_counter()
-        say("p_hi: strategy fixed, 1 - min P(F fail)")
-        p_hi = 1.0 - np.asarray(_check(induced, 'Pmin=? [F "fail"]', "MINIMIZE", env).get_value_vector())
+        certified = False
+        method = f"Storm robust VI ({precision:g}), NOT certified (the certified engine ran out of memory)"
+        say("the certified engine ran out of memory: p_lo and p_hi from Storm's value iteration, NOT certified")
+        warnings.warn("synthesis: the certified engine ran out of memory; p_lo and p_hi are Storm's early-stopped "
+                      "value iteration, with no error bound (summary.json: synthesis.certified = false)",
+                      stacklevel=2)
+        if no_guarantee_action == "lowest":
+            rows = lowest_rows_where_hopeless(product, rows, storm_values <= precision)
+        t_vi = time.perf_counter()
+        p_lo, p_hi = _uncertified_bounds(model, product, rows, storm_result, no_guarantee_action == "lowest",
+                                         labels, builder, precision)
+        p_star = np.full(product.n_states, np.nan)
+        timing = (0.0, time.perf_counter() - t_vi, 0.0)
+    strategy = product.row_action[rows].copy()
     t4 = time.perf_counter()
-    if np.any(p_lo > p_hi + precision):
-        s = int(np.argmax(p_lo - p_hi))
-        raise ToolError(f"Storm's bounds are inconsistent at product state {s}: p_lo {p_lo[s]} > p_hi {p_hi[s]}")
+    tol = 0.0 if certified else precision
+    if np.any(p_lo > p_hi + tol) or (certified and np.any(p_star < p_lo)):
+        s = int(np.argmax(np.maximum(p_lo - p_hi, (p_lo - p_star) if certified else -1.0)))
+        raise ToolError(f"the bounds are inconsistent at product state {s}: p_lo {p_lo[s]!r}, p_hi {p_hi[s]!r}, "
+                        f"p* {p_star[s]!r} (a bug: please report it)")
     p_lo = np.clip(p_lo, 0.0, 1.0)
-    p_hi = np.clip(np.maximum(p_hi, p_lo), 0.0, 1.0)  # p_hi ≥ p_lo within precision; never report a gap < 0
+    p_hi = np.clip(np.maximum(p_hi, p_lo), 0.0, 1.0)  # uncertified path: p_hi ≥ p_lo only within precision
     strategy[strategy == SINK_ACTION] = -1
     init = product.initial_state_of_cell
     return SynthesisResult(
         strategy=strategy,
         p_lo=p_lo,
         p_hi=p_hi,
+        p_star=p_star,
         cell_action=strategy[init],
         cell_p_lo=p_lo[init],
         cell_p_hi=p_hi[init],
+        cell_p_star=p_star[init],
         pair_cell=product.pair_cell,
         pair_dfa=product.pair_dfa,
         n_cells=product.n_cells,
@@ -587,7 +679,12 @@ def synthesize(
         action_names=product.action_names,
         precision=float(precision),
         n_lumped_rows=n_lumped,
-        timings=SynthesisTimings(t1 - t0, t2 - t1, t3 - t2, t4 - t3, t4 - t0),
+        timings=SynthesisTimings(t1 - t0, t2 - t1, *timing, t4 - t0),
+        method=method,
+        certified=certified,
+        storm_precision=float(storm_precision),
+        strategy_iterations=iterations,
+        certificate=certificate,
     )
 
 
@@ -596,8 +693,11 @@ def check_imdp(
     formula: str,
     precision: float = DEFAULT_PRECISION,
     timeout_s: float = 30.0,
-    builder: Builder = "memory",
+    builder: Builder = "auto",
+    engine: str = "certified",
+    storm_precision: float | None = None,
 ) -> SynthesisResult:
     """Glue for ``dkl2prism check``: formula over the IMDP's own labels → DFA → product → synthesis."""
     dfa = ltlf_to_dfa(formula, imdp.propositions, timeout_s=timeout_s)
-    return synthesize(build_product(imdp, dfa), precision=precision, builder=builder)
+    return synthesize(build_product(imdp, dfa), precision=precision, builder=builder, engine=engine,
+                      storm_precision=storm_precision)

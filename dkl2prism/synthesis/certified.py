@@ -1,0 +1,583 @@
+"""Certified robust synthesis: Storm's strategy improved until no action improves it, with certified p̌, p̂ and
+a certified upper bound p* on the robust optimum, at every size.
+
+Objects. The product is an interval MDP whose rows all have positive lower bounds (graph-preserving; the
+caller lumps zero lower bounds first). For a strategy σ (one row per state) the *chain* is the interval
+DTMC of σ's rows. For a target set T, F_σ(v)(s) = min_{p ∈ P_σ(s)} p·v (v = 1 on T) is nature's Bellman
+operator, and its least fixed point V_σ is min over nature of P_σ(F T). The robust optimum is the least
+fixed point V* of B(v)(s) = max_a min_{p ∈ P(s,a)} p·v.
+
+Why not value iteration. Storm's robust value iteration approaches V from below and creeps where the
+adversary circulates mass in strongly connected sets: ≈ 10⁴ sweeps on the demo product at precision 1e-6,
+and no error bound when it stops. Here each strategy is evaluated by *nature's policy iteration*: nature's
+greedy response P to v, then one sparse LU solve of (I − P_QQ) v_Q = P_QT 1; a few rounds reach nature's
+optimal response exactly (up to the solve's rounding). Then the strategy is improved (Howard): a state
+switches to an action whose nature-resolved value exceeds its own by more than ``SWITCH_TOLERANCE``.
+With exact values that never lowers any state's value (proof in :func:`improve`), and it stops after
+finitely many rounds at a strategy none of whose states has an action better by more than the tolerance.
+
+Certificates (the numbers reported are these, never the solver's estimates):
+
+**Lower bound p̌ (and 1 − p̂).** :func:`certify_lower`. Let Q be the states that reach T in the chain's
+graph. If v' ∈ [0, 1]ⁿ, v' = 1 on T, v' = 0 off Q ∪ T, and F_σ(v')(s) ≥ v'(s) at every s ∈ Q with
+v'(s) > 0 (checked with the float-sound lower bound of :func:`~dkl2prism.synthesis.bellman.min_lower`),
+then v' ≤ V_σ. Proof: let p*_s attain F_σ(V_σ)(s) = V_σ(s) and x = v' − V_σ. Where v'(s) > 0, s ∉ T:
+x(s) ≤ F_σ(v')(s) − F_σ(V_σ)(s) ≤ p*_s·v' − p*_s·V_σ = p*_s·x. Where v'(s) = 0 or s ∈ T, x(s) ≤ 0.
+If m = max x > 0, the set A where x = m lies in Q and every successor of a state of A is in A (p*_s puts
+mass ≥ lo > 0 on each of them and p*_s·x ≤ m), so A is closed and cannot reach T: a contradiction with
+A ⊆ Q. The candidate v' is the solve's v shifted down by η w, w the expected number of steps in Q under
+nature's final response (solved with the same LU): P v' = P v − η P w = v − η (w − 1) up to the solve's
+residual, so the check has a margin η per state. Where the check still fails the state is lowered (to
+its certified one-step value minus the margin, then to 0 after ``REPAIR_ROUNDS``): lowering keeps every
+hypothesis, so whatever the loop ends with is certified.
+
+**Upper bound p* of the robust optimum.** :func:`certify_optimum_upper`. If u ∈ [0, 1]ⁿ, u = 1 on the
+target and B(u) ≤ u at every state, then u ≥ V* (Knaster–Tarski: the least fixed point of a monotone map
+on the complete lattice [0, 1]ⁿ is the meet of its pre-fixed points). This needs no graph condition and no
+uniqueness. B(u)(s) ≤ u(s) is checked with the float-sound upper bound of
+:func:`~dkl2prism.synthesis.bellman.min_upper`, for every action, from nature's greedy response to the
+final values (any distribution of the box bounds a minimum from above). The candidate is the final
+strategy's value plus η h, h its expected steps (same margin argument); states that fail are raised to
+their certified one-step value plus the margin, then to 1 after ``REPAIR_ROUNDS``.
+"""
+
+from __future__ import annotations
+
+import time
+import warnings
+from collections.abc import Callable
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from dkl2prism.errors import ImdpError
+from dkl2prism.synthesis.bellman import Rows, greedy, min_lower, min_upper, one_minus_up, row_values
+
+SWITCH_TOLERANCE = 1e-10  # a state switches only to an action better by more than this (no cycling on ties)
+MAX_STRATEGY_ITERATIONS = 50
+MAX_NATURE_ITERATIONS = 50
+LU_MAX_ROW = 64  # a sparse LU only for systems with at most this many entries per row on average
+STEP_ROUNDS = 4  # greedy-then-solve rounds for the shift direction w (evaluate)
+NATURE_TOLERANCE = 1e-13  # nature's policy iteration stops when a round moves no value by more than this
+NOISE_FLOOR = 1e-9  # ... or when, below this, the residual stops halving (rounding noise, not progress)
+REPAIR_ROUNDS = 20
+# The upper check's repair raises a failing state to its certified one-step value plus η h: in a set of
+# tied actions this spreads like value iteration, so it gets more (cheap: only rows that see a raised
+# state are checked again) rounds before the rest is set to 1.
+UPPER_REPAIR_ROUNDS = 200
+FIRST_UPPER_ROUNDS = 10  # repair rounds for the first candidate before the tied-action direction is computed
+MIN_SHIFT = 1e-13  # η never below this (a floor above the solve's rounding on well-conditioned rows)
+
+Progress = Callable[[str], None]
+
+
+@dataclass(frozen=True)
+class Evaluation:
+    """Nature's policy iteration on one chain: the estimate ``values`` (not a bound), nature's final
+    greedy distribution ``p`` (chain entries), the expected steps ``steps`` in Q under it, Q itself."""
+
+    values: np.ndarray
+    p: np.ndarray
+    steps: np.ndarray
+    in_q: np.ndarray
+    residual: float
+    iterations: int
+    shift: float = MIN_SHIFT  # η of the certificate
+
+
+@dataclass(frozen=True)
+class Certificate:
+    values: np.ndarray  # certified bound per state
+    shift: float  # η
+    repaired: int  # states the check moved (lowered, or raised for an upper bound)
+    reset: int  # of those, states set to the trivial bound (0, or 1 for an upper bound)
+    rounds: int
+
+
+def induced_rows(full: Rows, rows: np.ndarray) -> Rows:
+    """The chain of a strategy: row ``rows[s]`` of ``full`` for each state s, as one row per state."""
+    return full.subset(rows)[0]
+
+
+def reaches(chain: Rows, n: int, target: np.ndarray) -> np.ndarray:
+    """(n,) bool: the states from which the chain's graph reaches ``target`` (target included). Every
+    listed successor has a positive lower bound, so this graph is the same for every resolution."""
+    import scipy.sparse as sp
+
+    edges = sp.csr_matrix((np.ones(chain.col.size), (chain.entry_row, chain.col)), shape=(n, n))
+    reach = np.zeros(n, dtype=bool)
+    reach[target] = True
+    frontier = reach.copy()
+    while frontier.any():  # backward breadth-first search, one frontier at a time
+        pred = (edges @ frontier.astype(np.float64)) > 0
+        frontier = pred & ~reach
+        reach |= pred
+    return reach
+
+
+class _LinearSolver:
+    """Solves (I − P_QQ) x = b for a sequence of nature distributions P on one chain and one set Q.
+
+    A sparse LU is the expensive step (≈ 0.3 s for 20 k states); successive systems differ in few rows, so
+    each new one is first tried by GMRES preconditioned with the last LU (two restarts of 20), and factored
+    anew only where that does not reach the accuracy of a direct solve. Only the estimate depends on this:
+    every reported number is checked afterwards (module docstring)."""
+
+    def __init__(self, chain: Rows, n: int, in_q: np.ndarray) -> None:
+        self.n = n
+        self.q = np.flatnonzero(in_q)
+        self.lu: Any = None
+        self.a: Any = None
+        self.factorisations = 0
+        self.retarget(chain)
+
+    def retarget(self, chain: Rows) -> None:
+        """Use this solver (and its last factorisation, as a preconditioner) for another chain on the same
+        Q, e.g. the next strategy's. The sparsity pattern of I − P_QQ is laid out once here; each
+        :meth:`set` only fills in the values."""
+        import scipy.sparse as sp
+
+        self.chain = chain
+        m = self.q.size
+        q_index = np.full(self.n, -1, dtype=np.int64)
+        q_index[self.q] = np.arange(m)
+        r, c = q_index[chain.entry_row], q_index[chain.col]
+        inside = (r >= 0) & (c >= 0)
+        self.off = np.flatnonzero(inside & (r != c))  # entries off the diagonal
+        self.loop = np.flatnonzero(inside & (r == c))  # self-loops, folded into the diagonal
+        self.loop_row = r[self.loop]
+        ri = np.concatenate([r[self.off], np.arange(m)])
+        ci = np.concatenate([c[self.off], np.arange(m)])
+        pattern = sp.csc_matrix((np.arange(1, ri.size + 1, dtype=np.float64), (ri, ci)), shape=(m, m))
+        self.slot = pattern.data.astype(np.int64) - 1  # CSC position → index into [off entries, diagonal]
+        self.pattern = pattern
+
+    def set(self, p: np.ndarray) -> None:
+        diagonal = np.ones(self.q.size)
+        np.subtract.at(diagonal, self.loop_row, p[self.loop])
+        a = self.pattern.copy()
+        a.data = np.concatenate([-p[self.off], diagonal])[self.slot]
+        self.a = a
+
+    def _factor(self) -> None:
+        import scipy.sparse as sp
+        from scipy.sparse.linalg import MatrixRankWarning, splu
+
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", MatrixRankWarning)
+            try:
+                self.lu = splu(self.a)
+            except RuntimeError:  # singular in floating point (leaks below rounding): factor a nearby system
+                self.lu = splu((self.a + 1e-13 * sp.identity(self.q.size, format="csc")).tocsc())
+        self.factorisations += 1
+
+    def solve(self, rhs: np.ndarray, tol: float = 1e-12, x0: np.ndarray | None = None) -> np.ndarray:
+        """x with |(I − P_QQ) x − rhs| ≤ tol · max(1, |rhs|) in every component where it can be had.
+
+        In order: GMRES preconditioned with the last LU (when there is one); plain GMRES from the last
+        solution (enough where the chain is absorbed in few steps, e.g. 5D: 0.02 s for 21 k states and
+        178 entries per row, where an LU fills in hopelessly); a fresh LU where the rows are short enough
+        for one (≤ LU_MAX_ROW entries on average); else plain GMRES with a larger budget, best effort. The
+        estimate is all that depends on it: the certificates check whatever comes out."""
+
+        with warnings.catch_warnings(), np.errstate(all="ignore"):
+            # a breakdown of GMRES (nearly singular systems) shows as NaN and fails the test below: no news
+            warnings.simplefilter("ignore", RuntimeWarning)
+            return self._solve(rhs, tol, x0)
+
+    def _solve(self, rhs: np.ndarray, tol: float, x0: np.ndarray | None) -> np.ndarray:
+        from scipy.sparse.linalg import LinearOperator, gmres
+
+        a = self.a.tocsr()  # row-major for the products (the LU takes the column-major original)
+        scale = max(1.0, float(np.max(np.abs(rhs), initial=0.0)))
+        # GMRES stops on a 2-norm test; ask it for a little more than the ∞-norm test below needs
+        stop = {"rtol": tol * 1e-2, "atol": tol * 1e-2 * scale}
+
+        def good(x: np.ndarray) -> bool:
+            return bool(np.all(np.isfinite(x)) and float(np.max(np.abs(a @ x - rhs), initial=0.0)) <= tol * scale)
+
+        if self.lu is not None:
+            lu = self.lu
+            m = LinearOperator(a.shape, matvec=lu.solve, dtype=np.float64)
+            x, _ = gmres(a, rhs, x0=lu.solve(rhs), M=m, restart=20, maxiter=2, **stop)
+            if good(x):
+                return np.asarray(x)
+        if x0 is not None and good(x0):
+            return np.asarray(x0)
+        x, _ = gmres(a, rhs, x0=x0, restart=30, maxiter=2, **stop)
+        if good(x):
+            return np.asarray(x)
+        if self.a.nnz <= LU_MAX_ROW * max(1, a.shape[0]):
+            self._factor()
+            x = self.lu.solve(rhs)
+            return np.asarray(x + self.lu.solve(rhs - a @ x))  # one step of iterative refinement
+        x, _ = gmres(a, rhs, x0=x, restart=50, maxiter=10, **stop)
+        return np.asarray(x)
+
+
+def evaluate(chain: Rows, n: int, target: np.ndarray, guess: np.ndarray | None = None,
+             solver: _LinearSolver | None = None) -> tuple[Evaluation, _LinearSolver]:
+    """Nature's policy iteration for min over nature of P(F target) on a chain (estimates, not bounds).
+    Stops when nature's greedy response to the current values moves none of them by more than 1e-14 (one
+    Bellman step from a fixed point), or after MAX_NATURE_ITERATIONS solves. ``solver``: the previous
+    call's, reused (its factorisation as a preconditioner) when it is for the same chain and Q."""
+    is_target = np.zeros(n, dtype=bool)
+    is_target[target] = True
+    in_q = reaches(chain, n, target) & ~is_target
+    base = is_target.astype(np.float64)
+    v = base.copy()
+    if guess is not None:
+        v[in_q] = np.clip(np.nan_to_num(np.asarray(guess, dtype=np.float64)[in_q]), 0.0, 1.0)
+    if solver is None or not np.array_equal(solver.q, np.flatnonzero(in_q)):
+        solver = _LinearSolver(chain, n, in_q)
+    elif solver.chain is not chain:
+        solver.retarget(chain)
+    if not in_q.any():
+        return Evaluation(base, greedy(chain, base).p, np.zeros(n), in_q, 0.0, 0, MIN_SHIFT), solver
+    q = solver.q
+    iterations = 0
+    history: list[float] = []
+    p = greedy(chain, v).p
+    for iterations in range(1, MAX_NATURE_ITERATIONS + 1):  # noqa: B007 (the count is returned)
+        solver.set(p)
+        rhs = np.bincount(chain.entry_row, weights=p * is_target[chain.col], minlength=n)[q]
+        warm = v[q].copy()
+        v = base.copy()
+        v[q] = np.clip(np.nan_to_num(solver.solve(rhs, x0=warm), nan=0.0), 0.0, 1.0)
+        p_next = greedy(chain, v).p
+        moved = float(np.max(np.abs(row_values(chain, p_next, v) - v)[in_q]))
+        history.append(moved)
+        # Exactly, nature's policy iteration lowers the values in every round and stops when its greedy
+        # response repeats. In floating point the solve is accurate only to about (condition number) × u,
+        # so once the Bellman residual stops halving the rounds are trading rounding noise, not progress.
+        stalled = len(history) >= 3 and moved <= NOISE_FLOOR and moved >= 0.5 * min(history[:-1])
+        if moved <= NATURE_TOLERANCE or stalled or np.array_equal(p_next, p):
+            break
+        p = p_next
+    # the Bellman residual: how far nature's best response to v moves it (what the certificate must absorb)
+    residual = max(history[-1], float(np.max(np.abs(row_values(chain, p, v) - v)[in_q])))
+    shift = _shift(residual)
+    # The shift direction w: expected steps in Q under nature's response to the *shifted* values v − η w.
+    # Against v alone, nature is indifferent between successors of (numerically) equal value; against
+    # v − η w it prefers those with the larger w, and w must account for that or the check fails on
+    # every tie. A few rounds of greedy-then-solve settle it (the systems differ in the tied rows only).
+    steps = np.zeros(n)
+    p_w = p
+    for _ in range(STEP_ROUNDS):
+        solver.set(p_w)
+        previous = steps.copy()
+        warm_steps = steps[q] if np.all(np.isfinite(steps[q])) and steps[q].any() else None
+        steps[q] = np.nan_to_num(np.maximum(solver.solve(np.ones(q.size), tol=1e-8, x0=warm_steps), 1.0),
+                                 nan=np.inf, posinf=np.inf)
+        p_next = greedy(chain, np.where(np.isfinite(steps), v - shift * steps, 0.0)).p
+        # w is only the direction of the shift (the check decides): a few rounds, or until it settles
+        with np.errstate(invalid="ignore"):  # inf − inf where a state is never absorbed: not settled
+            change = np.abs(steps - previous)[q] / np.maximum(steps[q], 1.0)
+        settled = bool(np.all(np.isfinite(change)) and np.max(change, initial=0.0) < 1e-3)
+        if np.array_equal(p_next, p_w) or settled:
+            break
+        p_w = p_next
+    return Evaluation(v, p, steps, in_q, residual, iterations, shift), solver
+
+
+def _shift(residual: float) -> float:
+    return max(MIN_SHIFT, 16.0 * residual)
+
+
+def certify_lower(chain: Rows, n: int, target: np.ndarray, ev: Evaluation) -> Certificate:
+    """A certified lower bound of min over nature of P(F target) under the chain (module docstring)."""
+    is_target = np.zeros(n, dtype=bool)
+    is_target[target] = True
+    eta = ev.shift
+    v = np.where(is_target, 1.0, 0.0)
+    finite = np.isfinite(ev.steps)
+    v[ev.in_q & finite] = np.clip(ev.values - eta * np.where(finite, ev.steps, 0.0), 0.0, 1.0)[ev.in_q & finite]
+    moved = np.zeros(n, dtype=bool)
+    reset = np.zeros(n, dtype=bool)
+    rounds = 0
+    while True:
+        rounds += 1
+        live = ev.in_q & (v > 0)
+        if not live.any():
+            break
+        bound = min_lower(chain, v, greedy(chain, v).lam)
+        fail = live & (bound < v)
+        if not fail.any():
+            break
+        moved |= fail
+        if rounds <= REPAIR_ROUNDS:  # below the certified one-step value, by a margin that doubles each round
+            margin = eta * np.where(finite[fail], ev.steps[fail], 1.0) * 2.0 ** rounds
+            v[fail] = np.clip(bound[fail] - margin, 0.0, 1.0)
+        elif rounds <= 2 * REPAIR_ROUNDS:
+            v[fail] = 0.0
+        else:  # give up on what is left: 0 is always a lower bound
+            v[live] = 0.0
+            fail = live
+        reset |= fail & (v == 0.0)
+    return Certificate(v, eta, int(moved.sum()), int(reset.sum()), rounds)
+
+
+def check_lower_certificate(model_rows: Rows, n: int, target: np.ndarray, values: np.ndarray) -> bool:
+    """Whether ``values`` passes the lower-bound certificate on a chain (one row per state): the check
+    of :func:`certify_lower` without any repair. A vector above the true value anywhere must fail."""
+    is_target = np.zeros(n, dtype=bool)
+    is_target[target] = True
+    in_q = reaches(model_rows, n, target) & ~is_target
+    v = np.asarray(values, dtype=np.float64)
+    if v.shape != (n,) or not np.all(np.isfinite(v)) or np.any((v < 0) | (v > 1)):
+        return False
+    if np.any(v[is_target] != 1.0) or np.any(v[~in_q & ~is_target] != 0.0):
+        return False
+    live = in_q & (v > 0)
+    bound = min_lower(model_rows, v, greedy(model_rows, v).lam)
+    return bool(np.all(bound[live] >= v[live]))
+
+
+def check_optimum_certificate(full: Rows, row_group: np.ndarray, n: int, target: np.ndarray, values: np.ndarray,
+                              p: np.ndarray | None = None) -> bool:
+    """Whether ``values`` passes the upper-bound certificate of the robust optimum (a pre-fixed point of B,
+    checked with the float-sound upper bound from the distributions ``p``, by default nature's greedy
+    response to ``values``), without any repair. A vector below the optimum anywhere must fail."""
+    u = np.asarray(values, dtype=np.float64)
+    if u.shape != (n,) or not np.all(np.isfinite(u)) or np.any((u < 0) | (u > 1)) or np.any(u[target] != 1.0):
+        return False
+    if p is None:
+        p = greedy(full, u).p
+    top = np.maximum.reduceat(min_upper(full, u, p), row_group[:-1])
+    is_target = np.zeros(n, dtype=bool)
+    is_target[target] = True
+    # absorbing states (every row a single self-loop): B(u) = u there exactly
+    row_state = np.repeat(np.arange(n, dtype=np.int64), np.diff(row_group))
+    self_loop = (full.length == 1) & (full.col[full.row_ptr[:-1]] == row_state)
+    absorbing = np.bincount(row_state, weights=~self_loop, minlength=n) == 0
+    return bool(np.all(is_target | absorbing | (u >= 1.0) | (top <= u)))
+
+
+def tied_max_steps(full: Rows, row_group: np.ndarray, n: int, rows: np.ndarray, p: np.ndarray,
+                   estimate: np.ndarray, fixed: np.ndarray, theta: float) -> np.ndarray:
+    """H = the largest expected number of steps before a fixed state when, in every state, the controller
+    may take any action *tied* with the best (one-step value within ``theta`` of ``estimate``), nature
+    playing ``p``: H = 1 + max_{a tied} P_a H, by policy iteration from ``rows``. Infinite where the tied
+    actions can avoid the fixed states forever (then no finite shift along H exists).
+
+    Why: a pre-fixed point u = v + η h must satisfy p_a·u ≤ u(s) for *every* action, and a tied action
+    (p_a·v ≈ v(s)) passes only if p_a·h ≤ h(s) − (rounding)/η. The strategy's own expected time h fails
+    that wherever a tied action leads into slower states (plateaus of equal value); H passes it by
+    construction (P_a H ≤ H − 1 for every tied a)."""
+    row_state = np.repeat(np.arange(n, dtype=np.int64), np.diff(row_group))
+    q = row_values(full, p, estimate)
+    tied = q >= estimate[row_state] - theta
+    tied[rows] = True
+    current = np.asarray(rows, dtype=np.int64).copy()
+    live = ~fixed
+    h = np.zeros(n)
+    solver: _LinearSolver | None = None
+    for _ in range(MAX_STRATEGY_ITERATIONS):
+        chain, entries = full.subset(current)
+        exits = reaches(chain, n, np.flatnonzero(fixed)) & live
+        if solver is None or not np.array_equal(solver.q, np.flatnonzero(exits)):
+            solver = _LinearSolver(chain, n, exits)
+        else:
+            solver.retarget(chain)
+        solver.set(p[entries])
+        h = np.zeros(n)
+        h[exits] = np.maximum(solver.solve(np.ones(int(exits.sum())), tol=1e-8), 1.0)
+        h[live & ~exits] = np.inf
+        huge = np.where(np.isfinite(h), h, 1e300)
+        val = np.where(tied, row_values(full, p, huge), -np.inf)
+        best = np.maximum.reduceat(val, row_group[:-1])
+        is_best = val >= best[row_state]
+        first_best = np.full(n, -1, dtype=np.int64)
+        hit = np.flatnonzero(is_best)[::-1]
+        first_best[row_state[hit]] = hit
+        switch = live & np.isfinite(h) & (best > val[current] * (1 + 1e-9) + 1e-9)
+        if not switch.any():
+            break
+        current = np.where(switch, first_best, current)
+    return h
+
+
+def certify_optimum_upper(full: Rows, row_group: np.ndarray, n: int, target: np.ndarray, zero: np.ndarray,
+                          estimate: np.ndarray, steps: np.ndarray, p: np.ndarray, eta: float,
+                          rows: np.ndarray | None = None) -> Certificate:
+    """A certified upper bound u ≥ V* of the robust optimum max_σ min_ν P(F target) (module docstring).
+    ``p``: a distribution in the box of every row of ``full`` (nature's greedy response to ``estimate``);
+    ``zero``: absorbing states that never reach the target (u = 0 is a pre-fixed point there); ``steps``:
+    the strategy ``rows``'s expected steps. The candidate v + η·steps is tried first; where a few rounds of
+    repair do not settle it (tied actions into slower states), v + η·H with H of :func:`tied_max_steps`."""
+    is_target = np.zeros(n, dtype=bool)
+    is_target[target] = True
+    fixed = is_target.copy()
+    fixed[zero] = True
+    row_state = np.repeat(np.arange(n, dtype=np.int64), np.diff(row_group))
+    # nature's mass on each row's own state: raising u(s) by δ raises that row's value by (self mass)·δ, so a
+    # repair that is to hold after it must raise by (excess)/(1 − self mass) (Gauss–Seidel on the self-loop)
+    loop = full.col == row_state[full.entry_row]
+    self_mass = np.minimum(np.bincount(full.entry_row, weights=np.where(loop, p, 0.0), minlength=full.n_rows),
+                           1.0 - 1e-12)
+
+    def attempt(direction: np.ndarray, max_rounds: int, give_up: bool) -> tuple[np.ndarray, int, int, bool]:
+        finite = np.where(np.isfinite(direction), direction, 0.0)
+        u = np.clip(estimate + eta * np.maximum(finite, 1.0), 0.0, 1.0)
+        u[~np.isfinite(direction)] = 1.0
+        u[is_target], u[zero] = 1.0, 0.0
+        moved = np.zeros(n, dtype=bool)
+        rounds = 0
+        check = np.arange(full.n_rows, dtype=np.int64)  # rows to check: all, then those that see a raised state
+        while check.size:
+            rounds += 1
+            sub, entries = full.subset(check)
+            row_top = min_upper(sub, u, p[entries])
+            top = np.full(n, -np.inf)
+            np.maximum.at(top, row_state[check], row_top)
+            fail = ~fixed & (u < 1.0) & (top > u)
+            if not fail.any():
+                return u, int(moved.sum()), rounds, True
+            if rounds > max_rounds and not give_up:
+                return u, int(moved.sum()), rounds, False
+            moved |= fail
+            if rounds <= max_rounds:  # above the certified one-step value by the self-loop's share, plus η h
+                worst = row_top >= top[row_state[check]]
+                stay = np.zeros(n)
+                np.maximum.at(stay, row_state[check][worst], self_mass[check][worst])
+                raise_by = (top[fail] - u[fail]) / (1.0 - stay[fail])
+                u[fail] = np.minimum(1.0, u[fail] + raise_by * (1 + 1e-9) + eta * np.maximum(finite[fail], 1.0))
+            else:  # give up on what is left: 1 is always an upper bound
+                u[fail] = 1.0
+            # a row's check can change only if one of its successors (or its own state) was raised
+            sees = np.zeros(full.n_rows, dtype=bool)
+            sees[full.entry_row[fail[full.col]]] = True
+            sees |= fail[row_state]
+            check = np.flatnonzero(sees)
+        return u, int(moved.sum()), rounds, True
+
+    u, moved, rounds, settled = attempt(steps, UPPER_REPAIR_ROUNDS, give_up=True)
+    if not settled or np.any(~fixed & (u >= 1.0) & (estimate < 1.0 - 1e-9)):
+        if rows is not None:
+            # The minimum of two pre-fixed points is one (B is monotone: B(min(u, u')) ≤ min(B u, B u')).
+            tied_steps = tied_max_steps(full, row_group, n, rows, p, estimate, fixed, theta=max(10.0 * eta, 1e-12))
+            other, moved_other, more, _ = attempt(
+                np.maximum(tied_steps, np.where(np.isfinite(steps), steps, np.inf)), UPPER_REPAIR_ROUNDS, True)
+            u, moved, rounds = np.minimum(u, other), max(moved, moved_other), rounds + more
+    return Certificate(u, eta, moved, int(np.sum(~fixed & (u >= 1.0) & (estimate < 1.0 - 1e-9))), rounds)
+
+
+def improve(full: Rows, row_group: np.ndarray, rows: np.ndarray, values: np.ndarray,
+            previous_p: np.ndarray | None = None,
+            tolerance: float = SWITCH_TOLERANCE) -> tuple[np.ndarray, int, np.ndarray, float]:
+    """One round of strategy improvement: each state takes its best row under nature's greedy response to
+    ``values`` where that row beats the current one by more than ``tolerance``. Returns the new rows, the
+    number of states switched, for every row a distribution in its box that is nature's greedy response to
+    ``values`` wherever the row could compete (reused by the p* check), and the largest one-step gain
+    max_s (max_a Q_a(v)(s) − v(s)) (how far v is from a fixed point of B; the p* candidate's margin).
+
+    ``previous_p``: distributions in the boxes from an earlier round. As min_p p·v ≤ p̃·v for any p̃ of the
+    box, a row with p̃·v ≤ v(s) + tolerance cannot be a switch, and only the other rows are resolved anew
+    (a heuristic saving: the decision is the same as resolving all rows, up to rounding).
+
+    Monotone (exact values V_σ of the current σ, σ' the new strategy): V_σ ≤ F_σ'(V_σ), with strict
+    inequality exactly at the switched states. Outside Q' (states that cannot reach the target under σ')
+    V_σ = 0: otherwise its maximum m > 0 over that closed set is attained at a state whose successors all
+    have value m (F_σ'(V_σ) ≥ V_σ and every successor carries mass), so a closed set with value m exists on
+    which no state switched (a switched state would have F_σ'(V_σ) > m), i.e. closed under σ with V_σ = m
+    > 0 and no path to the target: impossible. So F_σ'^k(V_σ) increases to a fixed point of F_σ', which is
+    unique on Q' (the argument of :func:`certify_lower`), i.e. V_σ ≤ V_σ'."""
+    n = row_group.shape[0] - 1
+    row_state = np.repeat(np.arange(n, dtype=np.int64), np.diff(row_group))
+    if previous_p is None:
+        p = greedy(full, values).p
+        q = row_values(full, p, values)
+    else:
+        p = previous_p.copy()
+        q = row_values(full, p, values)
+        candidate = q > values[row_state] + tolerance
+        candidate[rows] = True  # the current rows: their value is the reference
+        pick = np.flatnonzero(candidate)
+        sub, entries = full.subset(pick)
+        g = greedy(sub, values)
+        p[entries] = g.p
+        q[pick] = row_values(sub, g.p, values)
+    best = np.maximum.reduceat(q, row_group[:-1])
+    # the first row attaining the best value of its state
+    is_best = q >= best[row_state]
+    first_best = np.full(n, -1, dtype=np.int64)
+    hit = np.flatnonzero(is_best)[::-1]
+    first_best[row_state[hit]] = hit
+    switch = best > q[rows] + tolerance
+    new_rows = np.where(switch, first_best, rows)
+    return new_rows, int(switch.sum()), p, float(np.max(best - values, initial=0.0))
+
+
+@dataclass(frozen=True)
+class EngineResult:
+    rows: np.ndarray  # the final strategy (one row per state)
+    p_lo: np.ndarray  # certified lower bound of min over nature of P(F target)
+    p_hi: np.ndarray  # certified upper bound of max over nature of P(F target ∪ optimistic states)
+    p_star: np.ndarray  # certified upper bound of the robust optimum
+    strategy_iterations: int
+    switched: int  # states that changed action, all rounds together
+    lower: Certificate
+    upper: Certificate
+    optimum: Certificate
+    timings: dict[str, float]
+
+
+def certified_synthesis(full: Rows, row_group: np.ndarray, n: int, start_rows: np.ndarray, target: np.ndarray,
+                        fail: np.ndarray, zero: np.ndarray, guess: np.ndarray | None = None,
+                        say: Progress | None = None, fix_rows: Callable[[np.ndarray, np.ndarray], np.ndarray] | None
+                        = None, improve_strategy: bool = True) -> EngineResult:
+    """Improve ``start_rows`` (Storm's strategy) to a strategy no action improves by more than
+    SWITCH_TOLERANCE (or, with ``improve_strategy`` False, keep it), then certify p̌ (target),
+    p̂ = 1 − (lower bound of P(F fail)) and p* ≥ V*.
+
+    ``zero``: absorbing states of value 0 for the target (the failures of p̌); ``fail``: the failures of
+    p̂ (the states counted as success for p̂, e.g. "truncated", are the others). ``fix_rows(rows, p_star)``,
+    if given, may change the final strategy where the optimum is known to be small (the "lowest" rule);
+    the changed strategy is evaluated and certified again."""
+    say = say or (lambda _msg: None)
+    if full.lo.size and float(full.lo.min()) <= 0.0:
+        raise ImdpError("certified synthesis needs every lower bound > 0 (lump zero lower bounds first)")
+    t = {"improve": 0.0, "certify": 0.0, "optimum": 0.0}
+    rows = np.asarray(start_rows, dtype=np.int64)
+    values = guess
+    solver = None
+    p_all: np.ndarray | None = None
+    switched = 0
+    iterations = 0
+    t0 = time.perf_counter()
+    while True:
+        iterations += 1
+        chain = induced_rows(full, rows)
+        ev, solver = evaluate(chain, n, target, values, solver)
+        new_rows, k, p_all, gain = improve(full, row_group, rows, ev.values, p_all)
+        if not improve_strategy:  # Storm's strategy as it is (the round above only measured the gain)
+            break
+        say(f"strategy iteration {iterations}: {ev.iterations} nature rounds, {k} states improved")
+        values = ev.values
+        if k == 0 or iterations >= MAX_STRATEGY_ITERATIONS:
+            break
+        switched += k
+        rows = new_rows
+    t1 = time.perf_counter()
+    t["improve"] = t1 - t0
+    # u = v + η h must absorb the residual of v and the one-step gain left to the other actions
+    eta = _shift(ev.residual) + 2.0 * max(gain, 0.0)
+    optimum = certify_optimum_upper(full, row_group, n, target, zero, ev.values, ev.steps, p_all, eta, rows)
+    t2 = time.perf_counter()
+    t["optimum"] = t2 - t1
+    if fix_rows is not None:
+        fixed = fix_rows(rows, optimum.values)
+        if np.any(fixed != rows):
+            rows = fixed
+            chain = induced_rows(full, rows)
+            ev, solver = evaluate(chain, n, target, ev.values, solver)
+    lower = certify_lower(chain, n, target, ev)
+    say(f"p_lo certified (shift {lower.shift:.1e}, {lower.repaired} states lowered by the check)")
+    # warm start: nature's order for P(F fail) is close to the reverse of its order for P(F target)
+    ev_fail, _ = evaluate(chain, n, fail, 1.0 - lower.values)
+    upper_fail = certify_lower(chain, n, fail, ev_fail)
+    p_hi = one_minus_up(upper_fail.values)  # 1 − x rounded up
+    t["certify"] = time.perf_counter() - t2
+    say(f"p_hi certified; p* certified ({optimum.repaired} states raised by the check)")
+    return EngineResult(rows, lower.values, p_hi, optimum.values, iterations, switched, lower, upper_fail, optimum, t)

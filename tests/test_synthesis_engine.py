@@ -1,0 +1,316 @@
+"""The certified synthesis engine (synthesis/bellman.py, synthesis/certified.py): row bounds against exact
+arithmetic, the certificates against deliberately wrong vectors, and p̌ ≤ exact robust value ≤ p* against an
+independent exact solver (fractions, every strategy and every vertex of nature's polytopes enumerated)."""
+
+from __future__ import annotations
+
+import itertools
+import shutil
+from fractions import Fraction
+
+import numpy as np
+import pytest
+
+from dkl2prism.errors import ImdpError
+from dkl2prism.imdp.model import SINK_ACTION
+from dkl2prism.spec.product import N_SINKS, Product
+from dkl2prism.synthesis import synthesize
+from dkl2prism.synthesis.bellman import Rows, greedy, min_lower, min_upper, one_minus_up
+from dkl2prism.synthesis.certified import (
+    certify_lower,
+    check_lower_certificate,
+    check_optimum_certificate,
+    evaluate,
+    induced_rows,
+)
+from dkl2prism.synthesis.reference import reachability
+
+# -- helpers -------------------------------------------------------------------------------------------
+
+
+def product_from_rows(live_rows: list[list[dict[int, tuple[float, float]]]]) -> Product:
+    """A Product by hand: sinks 0..3 (accept, reject, outside, truncated), then one live state per entry of
+    ``live_rows``, each a list of rows {successor: (lo, hi)} (one per action)."""
+    n_live = len(live_rows)
+    n = N_SINKS + n_live
+    row_group, row_action, row_ptr, col, lo, hi = [0], [], [0], [], [], []
+    for s in range(N_SINKS):
+        row_action.append(SINK_ACTION)
+        col.append(s)
+        lo.append(1.0)
+        hi.append(1.0)
+        row_ptr.append(len(col))
+        row_group.append(len(row_action))
+    n_actions = max(len(r) for r in live_rows)
+    for rows in live_rows:
+        for a, succ in enumerate(rows):
+            row_action.append(a)
+            for t in sorted(succ):
+                col.append(t)
+                lo.append(succ[t][0])
+                hi.append(succ[t][1])
+            row_ptr.append(len(col))
+        row_group.append(len(row_action))
+    return Product(
+        n_states=n, action_names=tuple(f"u{a}" for a in range(n_actions)), row_group=np.array(row_group),
+        row_action=np.array(row_action), row_ptr=np.array(row_ptr), col=np.array(col), lo=np.array(lo),
+        hi=np.array(hi), pair_cell=np.concatenate([np.full(N_SINKS, -1), np.arange(n_live)]),
+        pair_dfa=np.concatenate([np.full(N_SINKS, -1), np.zeros(n_live, dtype=np.int64)]),
+        initial_state_of_cell=np.arange(N_SINKS, n), n_cells=n_live, n_dfa_states=1, dfa_propositions=(),
+    )
+
+
+def random_row(rng: np.random.Generator, succ: np.ndarray, tiny: bool) -> dict[int, tuple[float, float]]:
+    p = rng.dirichlet(np.ones(succ.size))
+    lo = p * rng.uniform(0.2, 1.0, succ.size)
+    hi = np.minimum(1.0, p * rng.uniform(1.0, 2.0, succ.size) + 1e-3)
+    if tiny:  # a leak with a lower bound down at 1e-300
+        lo[-1] = 10.0 ** -rng.integers(20, 301)
+    return {int(t): (float(a), float(b)) for t, a, b in zip(succ, lo, hi)}
+
+
+def random_product(seed: int, n_live: int = 3, n_actions: int = 2) -> Product:
+    """Tiny products with self-loops, cycles between live states (end components but for tiny leaks), states
+    that cannot reach the target, and lower bounds down to 1e-300."""
+    rng = np.random.default_rng(seed)
+    live = np.arange(N_SINKS, N_SINKS + n_live)
+    rows = []
+    dead = int(rng.integers(0, n_live)) if seed % 3 == 0 else -1  # a live state that never reaches accept
+    for i in range(n_live):
+        state_rows = []
+        for _ in range(n_actions):
+            others = rng.choice(live, size=int(rng.integers(1, 3)), replace=False)
+            exits = [0, 2] if i != dead else [1, 2]
+            if i == dead:
+                others = np.array([live[i]])
+            succ = np.unique(np.concatenate([others, rng.choice(exits, size=1)]))
+            state_rows.append(random_row(rng, succ, tiny=bool(rng.random() < 0.4)))
+        rows.append(state_rows)
+    return product_from_rows(rows)
+
+
+def exact_vertices(lo: list[Fraction], hi: list[Fraction]) -> list[tuple[Fraction, ...]]:
+    """Every vertex of {lo ≤ p ≤ hi, Σ p = 1}: the greedy fill for every order of the entries."""
+    out = set()
+    for order in itertools.permutations(range(len(lo))):
+        p = list(lo)
+        rest = 1 - sum(lo)
+        for j in order:
+            add = min(rest, hi[j] - lo[j])
+            p[j] += add
+            rest -= add
+        out.add(tuple(p))
+    return sorted(out)
+
+
+def exact_reach(n: int, dist: dict[int, dict[int, Fraction]], target: int) -> list[Fraction]:
+    """Exact P(F target) of a Markov chain (Fractions): 0 where the target is unreachable, else the solve."""
+    reach = {target}
+    changed = True
+    while changed:
+        changed = False
+        for s, row in dist.items():
+            if s not in reach and any(p > 0 and t in reach for t, p in row.items()):
+                reach.add(s)
+                changed = True
+    unknown = [s for s in range(n) if s in reach and s != target and s in dist]
+    index = {s: i for i, s in enumerate(unknown)}
+    m = len(unknown)
+    a = [[Fraction(0)] * m + [Fraction(0)] for _ in range(m)]
+    for s in unknown:
+        i = index[s]
+        a[i][i] += 1
+        for t, p in dist[s].items():
+            if t == target:
+                a[i][m] += p
+            elif t in index:
+                a[i][index[t]] -= p
+    for c in range(m):  # Gauss–Jordan (the matrix is non-singular on the reaching states)
+        piv = next(r for r in range(c, m) if a[r][c] != 0)
+        a[c], a[piv] = a[piv], a[c]
+        a[c] = [x / a[c][c] for x in a[c]]
+        for r in range(m):
+            if r != c and a[r][c] != 0:
+                f = a[r][c]
+                a[r] = [x - f * y for x, y in zip(a[r], a[c])]
+    value = [Fraction(0)] * n
+    value[target] = Fraction(1)
+    for s in unknown:
+        value[s] = a[index[s]][m]
+    return value
+
+
+def exact_robust(product: Product) -> tuple[list[Fraction], dict[tuple[int, ...], list[Fraction]]]:
+    """max over memoryless strategies of min over nature's vertex policies of P(F accept), exactly, per
+    state; and each strategy's own min (memoryless deterministic choices suffice for both players)."""
+    live = list(range(N_SINKS, product.n_states))
+    rows_of = {s: list(range(product.row_group[s], product.row_group[s + 1])) for s in live}
+    verts = {}
+    for r in range(product.n_rows):
+        a, b = product.row_ptr[r], product.row_ptr[r + 1]
+        lo = [Fraction(float(x)) for x in product.lo[a:b]]
+        hi = [Fraction(float(x)) for x in product.hi[a:b]]
+        verts[r] = [dict(zip(product.col[a:b].tolist(), v)) for v in exact_vertices(lo, hi)]
+    per_strategy = {}
+    best = [Fraction(0)] * product.n_states
+    for choice in itertools.product(*(rows_of[s] for s in live)):
+        worst = None
+        for nature in itertools.product(*(verts[r] for r in choice)):
+            dist = dict(zip(live, nature))
+            v = exact_reach(product.n_states, dist, 0)
+            worst = v if worst is None else [min(x, y) for x, y in zip(worst, v)]
+        assert worst is not None
+        per_strategy[choice] = worst
+        best = [max(x, y) for x, y in zip(best, worst)]
+    best[0] = Fraction(1)
+    return best, per_strategy
+
+
+# -- row bounds ----------------------------------------------------------------------------------------
+
+
+def test_row_bounds_bracket_the_exact_minimum():
+    rng = np.random.default_rng(0)
+    for _ in range(200):
+        k = int(rng.integers(1, 7))
+        p = rng.dirichlet(np.ones(k))
+        lo = p * rng.uniform(0.0, 1.0, k)
+        hi = np.minimum(1.0, p * rng.uniform(1.0, 3.0, k) + rng.uniform(0, 1e-3))
+        if rng.random() < 0.3:
+            lo[0] = 1e-300
+        values = rng.random(k) * (rng.random(k) < 0.8)
+        rows = Rows.of(type("M", (), {"row_ptr": np.array([0, k]), "col": np.arange(k), "lo": lo, "hi": hi})())
+        g = greedy(rows, values)
+        lower = min_lower(rows, values, g.lam)[0]
+        upper = min_upper(rows, values, g.p)[0]
+        exact = min(sum(Fraction(float(x)) * Fraction(float(y)) for x, y in zip(v, values))
+                    for v in exact_vertices([Fraction(float(x)) for x in lo], [Fraction(float(x)) for x in hi]))
+        assert Fraction(float(lower)) <= exact <= Fraction(float(upper))
+        assert upper - lower < 1e-13  # tight at the greedy's breakpoint
+        # any λ gives a lower bound (weak duality), the greedy's the best
+        for lam in rng.random(3):
+            assert Fraction(float(min_lower(rows, values, np.array([lam]))[0])) <= exact
+
+
+def test_one_minus_up_is_an_upper_bound():
+    x = np.array([0.0, 1e-17, 0.1, 0.3, 0.5, 0.7, 1.0, 0.123456789])
+    up = one_minus_up(x)
+    assert all(Fraction(float(u)) >= 1 - Fraction(float(v)) for u, v in zip(up, x))
+    assert up[-2] == 0.0 and up[0] == 1.0
+
+
+def test_rows_that_admit_no_distribution_or_are_not_numbers_are_refused():
+    bad_sum = product_from_rows([[{0: (0.6, 0.7), 1: (0.5, 0.6)}]])  # Σ lo = 1.1
+    with pytest.raises(ImdpError, match="admits no distribution"):
+        synthesize(bad_sum)
+    short = product_from_rows([[{0: (0.1, 0.4), 1: (0.1, 0.5)}]])  # Σ hi = 0.9
+    with pytest.raises(ImdpError, match="admits no distribution"):
+        synthesize(short)
+    nan = product_from_rows([[{0: (float("nan"), 0.7), 1: (0.3, 1.0)}]])
+    with pytest.raises(ImdpError, match="not a number|sub-interval"):
+        synthesize(nan)
+    # decided exactly: Σ lo = 1 exactly in floating point but not in reals would be refused; 1 − 2^-53 passes
+    fine = product_from_rows([[{0: (0.5, 0.5), 1: (0.5 - 2.0 ** -54, 0.5)}]])
+    assert synthesize(fine).certified
+
+
+# -- certificates --------------------------------------------------------------------------------------
+
+
+def three_state_chain() -> Product:
+    """One live state: self-loop 0.997, accept 0.001, outside 0.002 (point intervals): P(F accept) = 1/3.
+    Value iteration from below creeps (Storm: 0.33300 at precision 1e-6, 0.001 at 1e-2)."""
+    return product_from_rows([[{0: (0.001, 0.001), 2: (0.002, 0.002), 4: (0.997, 0.997)}]])
+
+
+def test_the_creeping_chain_reads_one_third():
+    result = synthesize(three_state_chain())
+    third = Fraction(1, 3)
+    value = Fraction(float(result.p_lo[4]))
+    assert value <= third and third - value < Fraction(1, 10**9)
+    assert Fraction(float(result.p_star[4])) >= third - Fraction(1, 10**15)  # float rows: 1/3 within rounding
+    assert result.certified and result.record()["optimality_gap_max"] < 1e-9
+
+
+def test_a_wrong_value_vector_fails_the_certificates():
+    product = random_product(4, n_live=3)
+    full = Rows.of(product)
+    n = product.n_states
+    result = synthesize(product)
+    rows = product.row_group[:-1].copy()
+    for s in range(N_SINKS, n):  # the strategy's rows
+        group = np.arange(product.row_group[s], product.row_group[s + 1])
+        rows[s] = group[product.row_action[group] == result.strategy[s]][0]
+    chain = induced_rows(full, rows)
+    assert check_lower_certificate(chain, n, np.array([0]), result.p_lo)
+    assert check_optimum_certificate(full, product.row_group, n, np.array([0]), result.p_star)
+    live = np.flatnonzero(result.p_lo > 1e-6)
+    live = live[live >= N_SINKS]
+    assert live.size
+    for s in live:
+        too_high = result.p_lo.copy()
+        too_high[s] = min(1.0, result.p_star[s] + 1e-3)
+        assert not check_lower_certificate(chain, n, np.array([0]), too_high)
+        too_low = result.p_star.copy()
+        too_low[s] = max(0.0, result.p_lo[s] - 1e-3)
+        assert not check_optimum_certificate(full, product.row_group, n, np.array([0]), too_low)
+
+
+@pytest.mark.parametrize("seed", range(12))
+def test_bracket_against_an_independent_exact_solver(seed):
+    """p̌ ≤ exact value of the returned strategy ≤ exact robust optimum ≤ p*, p̂ ≥ the strategy's optimistic
+    value; the engine's strategy is optimal up to the gap."""
+    product = random_product(seed)
+    result = synthesize(product)
+    optimum, per_strategy = exact_robust(product)
+    live = list(range(N_SINKS, product.n_states))
+    choice = []
+    for s in live:
+        group = range(product.row_group[s], product.row_group[s + 1])
+        choice.append(next(r for r in group if product.row_action[r] == result.strategy[s]))
+    value = per_strategy[tuple(choice)]
+    for s in live:
+        assert Fraction(float(result.p_lo[s])) <= value[s] <= optimum[s] <= Fraction(float(result.p_star[s]))
+        assert optimum[s] - Fraction(float(result.p_lo[s])) < Fraction(1, 10**6)
+    # p̂: 1 − min P(F fail) ≥ max P(F accept ∪ truncated), checked by a converged reference
+    rows = np.array([product.row_group[s] for s in range(N_SINKS)] + choice)
+    no_fail = 1 - reachability(product, product.fail_states, nature="min", strategy_rows=rows, tol=1e-15).values
+    assert np.all(result.p_hi >= no_fail - 1e-12)
+
+
+@pytest.mark.skipif(shutil.which("mona") is None, reason="mona is not installed")
+def test_storm_at_tight_precision_agrees():
+    import sys
+    from pathlib import Path
+
+    sys.path.insert(0, str(Path(__file__).parent))  # the random IMDPs of test_synthesis
+    from test_synthesis import random_imdp
+
+    from dkl2prism.spec import build_product, ltlf_to_dfa
+    from dkl2prism.synthesis import storm
+
+    imdp = random_imdp(300, 3, 8, 2, width=0.9)
+    product = build_product(imdp, ltlf_to_dfa("G(!b) & F(a) & F(c)", imdp.propositions))
+    result = synthesize(product)
+    model = storm.build_storm_model(product.row_group, product.row_ptr, product.col, product.lo, product.hi,
+                                    storm._labels(product))
+    _rows, storm_values, _ = storm._storm_strategy(model, product, 1e-10)
+    assert np.all(result.p_star >= storm_values - 1e-12)  # Storm iterates from below: never above the optimum
+    assert np.max(np.abs(result.p_lo - storm_values)) < 1e-6
+    assert result.record()["optimality_gap_max"] < 1e-6
+
+
+def test_evaluation_and_certificate_on_a_fixed_strategy_with_ties():
+    """Two successors of equal value but different expected times: the shift must follow nature's
+    preference among them, or the check fails on the tie (evaluate's shift direction)."""
+    product = product_from_rows([
+        [{0: (0.1, 0.2), 5: (0.3, 0.6), 6: (0.3, 0.6)}],
+        [{0: (0.5, 0.5), 2: (0.5, 0.5)}],
+        [{0: (0.05, 0.05), 2: (0.05, 0.05), 6: (0.9, 0.9)}],
+    ])
+    full = Rows.of(product)
+    chain = induced_rows(full, product.row_group[:-1])
+    ev, _ = evaluate(chain, product.n_states, np.array([0]))
+    assert ev.values[5] == pytest.approx(0.5) and ev.values[6] == pytest.approx(0.5)
+    cert = certify_lower(chain, product.n_states, np.array([0]), ev)
+    assert cert.repaired == 0 and cert.values[4] == pytest.approx(0.1 + 0.9 * 0.5, abs=1e-9)
