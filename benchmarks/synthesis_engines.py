@@ -41,7 +41,7 @@ CASES = {
     "dubins-0": ("runs/dubins9200", "specs/dubins_phi1.toml", 0),
     "dubins-2": ("runs/dubins9200", "specs/dubins_phi1.toml", -1),
     "sys5d-0": ("runs/sys5d", "specs/sys5d_phi1.toml", 0),
-    "sys5d-2": ("runs/sys5d", "specs/sys5d_phi1.toml", -1),
+    "sys5d-1": ("runs/sys5d", "specs/sys5d_phi1.toml", 1),
 }
 THRESHOLD = 0.95
 OLD_CERTIFY_MAX_STATES, OLD_CERTIFY_MAX_TRANSITIONS = 20_000, 2_000_000  # the old engine's certified path

@@ -61,7 +61,7 @@ LU_MAX_ROW = 64  # a sparse LU only for systems with at most this many entries p
 STEP_ROUNDS = 4  # greedy-then-solve rounds for the shift direction w (evaluate)
 NATURE_TOLERANCE = 1e-13  # nature's policy iteration stops when a round moves no value by more than this
 NOISE_FLOOR = 1e-9  # ... or when, below this, the residual stops halving (rounding noise, not progress)
-REPAIR_ROUNDS = 20
+REPAIR_ROUNDS = 40
 # The upper check's repair raises a failing state to its certified one-step value plus η h: in a set of
 # tied actions this spreads like value iteration, so it gets more (cheap: only rows that see a raised
 # state are checked again) rounds before the rest is set to 1.
@@ -128,6 +128,7 @@ class _LinearSolver:
         self.n = n
         self.q = np.flatnonzero(in_q)
         self.lu: Any = None
+        self.exact = True  # whether self.lu is a complete LU (else an incomplete one)
         self.a: Any = None
         self.factorisations = 0
         self.retarget(chain)
@@ -170,6 +171,7 @@ class _LinearSolver:
                 self.lu = splu(self.a)
             except RuntimeError:  # singular in floating point (leaks below rounding): factor a nearby system
                 self.lu = splu((self.a + 1e-13 * sp.identity(self.q.size, format="csc")).tocsc())
+        self.exact = True
         self.factorisations += 1
 
     def solve(self, rhs: np.ndarray, tol: float = 1e-12, x0: np.ndarray | None = None) -> np.ndarray:
@@ -200,8 +202,10 @@ class _LinearSolver:
         if self.lu is not None:
             lu = self.lu
             m = LinearOperator(a.shape, matvec=lu.solve, dtype=np.float64)
-            x, _ = gmres(a, rhs, x0=lu.solve(rhs), M=m, restart=20, maxiter=2, **stop)
-            if good(x):
+            # an exact LU of a nearby system needs few iterations; an incomplete one more, and it is not
+            # factored again (≈ 6 s each on the refined 5D chain): what GMRES reaches with it is the estimate
+            x, _ = gmres(a, rhs, x0=lu.solve(rhs), M=m, restart=30, maxiter=2 if self.exact else 8, **stop)
+            if good(x) or not self.exact:
                 return np.asarray(x)
         if x0 is not None and good(x0):
             return np.asarray(x0)
@@ -212,7 +216,18 @@ class _LinearSolver:
             self._factor()
             x = self.lu.solve(rhs)
             return np.asarray(x + self.lu.solve(rhs - a @ x))  # one step of iterative refinement
-        x, _ = gmres(a, rhs, x0=x, restart=50, maxiter=10, **stop)
+        # long rows and slow absorption (refined 5D: 31 k states, 178 entries per row, 10⁵ expected steps):
+        # an incomplete LU (≈ 3 × the entries) as GMRES's preconditioner, kept for the next systems
+        from scipy.sparse.linalg import spilu
+
+        try:
+            self.lu = spilu(self.a, drop_tol=1e-3, fill_factor=3)
+            self.exact = False
+            self.factorisations += 1
+        except RuntimeError:
+            self.lu = None
+        m = None if self.lu is None else LinearOperator(a.shape, matvec=self.lu.solve, dtype=np.float64)
+        x, _ = gmres(a, rhs, x0=x, M=m, restart=30, maxiter=10, **stop)
         return np.asarray(x)
 
 
@@ -251,7 +266,10 @@ def evaluate(chain: Rows, n: int, target: np.ndarray, guess: np.ndarray | None =
         # Exactly, nature's policy iteration lowers the values in every round and stops when its greedy
         # response repeats. In floating point the solve is accurate only to about (condition number) × u,
         # so once the Bellman residual stops halving the rounds are trading rounding noise, not progress.
-        stalled = len(history) >= 3 and moved <= NOISE_FLOOR and moved >= 0.5 * min(history[:-1])
+        # (or, however large, after 8 rounds in which the last three did not halve it: the solver's
+        # accuracy is the floor then, e.g. an incomplete LU on a long-row chain)
+        stalled = (len(history) >= 3 and moved <= NOISE_FLOOR and moved >= 0.5 * min(history[:-1])) or (
+            len(history) >= 8 and moved >= 0.5 * min(history[:-3]))
         if moved <= NATURE_TOLERANCE or stalled or np.array_equal(p_next, p):
             break
         p = p_next
@@ -306,8 +324,8 @@ def certify_lower(chain: Rows, n: int, target: np.ndarray, ev: Evaluation) -> Ce
         if not fail.any():
             break
         moved |= fail
-        if rounds <= REPAIR_ROUNDS:  # below the certified one-step value, by a margin that doubles each round
-            margin = eta * np.where(finite[fail], ev.steps[fail], 1.0) * 2.0 ** rounds
+        if rounds <= REPAIR_ROUNDS:  # below the certified one-step value by a margin of η w
+            margin = eta * np.where(finite[fail], ev.steps[fail], 1.0)
             v[fail] = np.clip(bound[fail] - margin, 0.0, 1.0)
         elif rounds <= 2 * REPAIR_ROUNDS:
             v[fail] = 0.0

@@ -20,9 +20,10 @@ from typing import Literal, Protocol
 import numpy as np
 
 from dkl2prism.errors import ImdpError
+from dkl2prism.synthesis.bellman import IntervalRows
 
 
-class SparseIntervalModel(Protocol):
+class SparseIntervalModel(IntervalRows, Protocol):
     """Read-only view of the CSR arrays (an IMDP, a Product, or any object with these attributes)."""
 
     @property
@@ -31,14 +32,6 @@ class SparseIntervalModel(Protocol):
     def row_group(self) -> np.ndarray: ...
     @property
     def row_action(self) -> np.ndarray: ...
-    @property
-    def row_ptr(self) -> np.ndarray: ...
-    @property
-    def col(self) -> np.ndarray: ...
-    @property
-    def lo(self) -> np.ndarray: ...
-    @property
-    def hi(self) -> np.ndarray: ...
 
 
 @dataclass(frozen=True)
