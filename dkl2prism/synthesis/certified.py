@@ -28,8 +28,8 @@ mass ≥ lo > 0 on each of them and p*_s·x ≤ m), so A is closed and cannot re
 A ⊆ Q. The candidate v' is the solve's v shifted down by η w, w the expected number of steps in Q under
 nature's final response (solved with the same LU): P v' = P v − η P w = v − η (w − 1) up to the solve's
 residual, so the check has a margin η per state. Where the check still fails the state is lowered (to
-its certified one-step value minus the margin, then to 0 after ``REPAIR_ROUNDS``): lowering keeps every
-hypothesis, so whatever the loop ends with is certified.
+its certified one-step value minus the margin for ``REPAIR_ROUNDS`` rounds, then to 0): lowering keeps
+every hypothesis, so whatever the loop ends with is certified.
 
 **Upper bound p* of the robust optimum.** :func:`certify_optimum_upper`. If u ∈ [0, 1]ⁿ, u = 1 on the
 target and B(u) ≤ u at every state, then u ≥ V* (Knaster–Tarski: the least fixed point of a monotone map
@@ -38,7 +38,9 @@ uniqueness. B(u)(s) ≤ u(s) is checked with the float-sound upper bound of
 :func:`~dkl2prism.synthesis.bellman.min_upper`, for every action, from nature's greedy response to the
 final values (any distribution of the box bounds a minimum from above). The candidate is the final
 strategy's value plus η h, h its expected steps (same margin argument); states that fail are raised to
-their certified one-step value plus the margin, then to 1 after ``REPAIR_ROUNDS``.
+their certified one-step value plus the margin for ``UPPER_REPAIR_ROUNDS`` rounds, then to 1. Where that
+leaves states at 1, a second candidate along the expected steps of tied actions is certified the same
+way, and the minimum of the two is returned (B(min(u, u')) ≤ min(B u, B u'): still a pre-fixed point).
 """
 
 from __future__ import annotations
@@ -66,7 +68,6 @@ REPAIR_ROUNDS = 40
 # tied actions this spreads like value iteration, so it gets more (cheap: only rows that see a raised
 # state are checked again) rounds before the rest is set to 1.
 UPPER_REPAIR_ROUNDS = 200
-FIRST_UPPER_ROUNDS = 10  # repair rounds for the first candidate before the tied-action direction is computed
 MIN_SHIFT = 1e-13  # η never below this (a floor above the solve's rounding on well-conditioned rows)
 
 Progress = Callable[[str], None]
@@ -422,8 +423,8 @@ def certify_optimum_upper(full: Rows, row_group: np.ndarray, n: int, target: np.
     """A certified upper bound u ≥ V* of the robust optimum max_σ min_ν P(F target) (module docstring).
     ``p``: a distribution in the box of every row of ``full`` (nature's greedy response to ``estimate``);
     ``zero``: absorbing states that never reach the target (u = 0 is a pre-fixed point there); ``steps``:
-    the strategy ``rows``'s expected steps. The candidate v + η·steps is tried first; where a few rounds of
-    repair do not settle it (tied actions into slower states), v + η·H with H of :func:`tied_max_steps`."""
+    the strategy ``rows``'s expected steps. The candidate v + η·steps first; where its repair leaves states
+    at 1 (tied actions into slower states), also v + η·H with H of :func:`tied_max_steps`, and the minimum."""
     is_target = np.zeros(n, dtype=bool)
     is_target[target] = True
     fixed = is_target.copy()
@@ -435,7 +436,8 @@ def certify_optimum_upper(full: Rows, row_group: np.ndarray, n: int, target: np.
     self_mass = np.minimum(np.bincount(full.entry_row, weights=np.where(loop, p, 0.0), minlength=full.n_rows),
                            1.0 - 1e-12)
 
-    def attempt(direction: np.ndarray, max_rounds: int, give_up: bool) -> tuple[np.ndarray, int, int, bool]:
+    def attempt(direction: np.ndarray) -> tuple[np.ndarray, int, int]:
+        """The candidate v + η·direction, repaired until it passes (at worst by setting states to 1)."""
         finite = np.where(np.isfinite(direction), direction, 0.0)
         u = np.clip(estimate + eta * np.maximum(finite, 1.0), 0.0, 1.0)
         u[~np.isfinite(direction)] = 1.0
@@ -451,11 +453,9 @@ def certify_optimum_upper(full: Rows, row_group: np.ndarray, n: int, target: np.
             np.maximum.at(top, row_state[check], row_top)
             fail = ~fixed & (u < 1.0) & (top > u)
             if not fail.any():
-                return u, int(moved.sum()), rounds, True
-            if rounds > max_rounds and not give_up:
-                return u, int(moved.sum()), rounds, False
+                break
             moved |= fail
-            if rounds <= max_rounds:  # above the certified one-step value by the self-loop's share, plus η h
+            if rounds <= UPPER_REPAIR_ROUNDS:  # above the certified one-step value by the self-loop's share, plus η h
                 worst = row_top >= top[row_state[check]]
                 stay = np.zeros(n)
                 np.maximum.at(stay, row_state[check][worst], self_mass[check][worst])
@@ -468,16 +468,14 @@ def certify_optimum_upper(full: Rows, row_group: np.ndarray, n: int, target: np.
             sees[full.entry_row[fail[full.col]]] = True
             sees |= fail[row_state]
             check = np.flatnonzero(sees)
-        return u, int(moved.sum()), rounds, True
+        return u, int(moved.sum()), rounds
 
-    u, moved, rounds, settled = attempt(steps, UPPER_REPAIR_ROUNDS, give_up=True)
-    if not settled or np.any(~fixed & (u >= 1.0) & (estimate < 1.0 - 1e-9)):
-        if rows is not None:
-            # The minimum of two pre-fixed points is one (B is monotone: B(min(u, u')) ≤ min(B u, B u')).
-            tied_steps = tied_max_steps(full, row_group, n, rows, p, estimate, fixed, theta=max(10.0 * eta, 1e-12))
-            other, moved_other, more, _ = attempt(
-                np.maximum(tied_steps, np.where(np.isfinite(steps), steps, np.inf)), UPPER_REPAIR_ROUNDS, True)
-            u, moved, rounds = np.minimum(u, other), max(moved, moved_other), rounds + more
+    u, moved, rounds = attempt(steps)
+    if rows is not None and np.any(~fixed & (u >= 1.0) & (estimate < 1.0 - 1e-9)):
+        # The minimum of two pre-fixed points is one (B is monotone: B(min(u, u')) ≤ min(B u, B u')).
+        tied_steps = tied_max_steps(full, row_group, n, rows, p, estimate, fixed, theta=max(10.0 * eta, 1e-12))
+        other, moved_other, more = attempt(np.maximum(tied_steps, np.where(np.isfinite(steps), steps, np.inf)))
+        u, moved, rounds = np.minimum(u, other), max(moved, moved_other), rounds + more
     return Certificate(u, eta, moved, int(np.sum(~fixed & (u >= 1.0) & (estimate < 1.0 - 1e-9))), rounds)
 
 
