@@ -1,4 +1,5 @@
-"""Synthesis: robust strategy and the bounds p̌, p̂ with Storm; a numpy reference value iteration for tests."""
+"""Synthesis: Storm's robust strategy, improved and certified (p̌, p̂, p*) by certified.py on bellman.py's sound
+row bounds; a numpy reference value iteration for tests."""
 
 from dkl2prism.synthesis.storm import (
     SynthesisResult,
