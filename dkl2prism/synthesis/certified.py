@@ -337,6 +337,17 @@ def certify_lower(chain: Rows, n: int, target: np.ndarray, ev: Evaluation) -> Ce
     return Certificate(v, eta, int(moved.sum()), int(reset.sum()), rounds)
 
 
+def certify_strategy(chain: Rows, n: int, target: np.ndarray, fail: np.ndarray,
+                     ev: Evaluation) -> tuple[Certificate, Certificate, np.ndarray]:
+    """p̌ and p̂ of a strategy's chain: the certificate of P(F target) from its evaluation ``ev``, that of
+    P(F fail) (evaluated here), and p̂ = 1 − the latter rounded up."""
+    lower = certify_lower(chain, n, target, ev)
+    # warm start: nature's order for P(F fail) is close to the reverse of its order for P(F target)
+    ev_fail, _ = evaluate(chain, n, fail, 1.0 - lower.values)
+    upper_fail = certify_lower(chain, n, fail, ev_fail)
+    return lower, upper_fail, one_minus_up(upper_fail.values)
+
+
 def check_lower_certificate(model_rows: Rows, n: int, target: np.ndarray, values: np.ndarray) -> bool:
     """Whether ``values`` passes the lower-bound certificate on a chain (one row per state): the check
     of :func:`certify_lower` without any repair. A vector above the true value anywhere must fail."""
@@ -588,12 +599,8 @@ def certified_synthesis(full: Rows, row_group: np.ndarray, n: int, start_rows: n
             rows = fixed
             chain = induced_rows(full, rows)
             ev, solver = evaluate(chain, n, target, ev.values, solver)
-    lower = certify_lower(chain, n, target, ev)
-    say(f"p_lo certified (shift {lower.shift:.1e}, {lower.repaired} states lowered by the check)")
-    # warm start: nature's order for P(F fail) is close to the reverse of its order for P(F target)
-    ev_fail, _ = evaluate(chain, n, fail, 1.0 - lower.values)
-    upper_fail = certify_lower(chain, n, fail, ev_fail)
-    p_hi = one_minus_up(upper_fail.values)  # 1 − x rounded up
+    lower, upper_fail, p_hi = certify_strategy(chain, n, target, fail, ev)
+    say(f"p_lo, p_hi certified (shift {lower.shift:.1e}, {lower.repaired} states lowered by the check); "
+        f"p* certified ({optimum.repaired} states raised by the check)")
     t["certify"] = time.perf_counter() - t2
-    say(f"p_hi certified; p* certified ({optimum.repaired} states raised by the check)")
     return EngineResult(rows, lower.values, p_hi, optimum.values, iterations, switched, lower, upper_fail, optimum, t)

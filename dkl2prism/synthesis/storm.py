@@ -504,8 +504,8 @@ def evaluate_strategy(
     """Certified (p̌, p̂) per product state of a fixed memoryless strategy (action per state), as in
     :func:`synthesize`. ``precision`` and ``builder`` are accepted for compatibility and not needed: the
     bounds come from nature's policy iteration and their certificates, not from Storm."""
-    from dkl2prism.synthesis.bellman import Rows, one_minus_up
-    from dkl2prism.synthesis.certified import certify_lower, evaluate, induced_rows
+    from dkl2prism.synthesis.bellman import Rows
+    from dkl2prism.synthesis.certified import certify_strategy, evaluate, induced_rows
 
     _check_precision(precision)
     product, _ = lump_zero_lower_bounds(product)
@@ -514,10 +514,8 @@ def evaluate_strategy(
     chain = induced_rows(full, rows)
     target, fail, _ = _targets(product)
     ev, _ = evaluate(chain, product.n_states, target)
-    lower = certify_lower(chain, product.n_states, target, ev)
-    ev_fail, _ = evaluate(chain, product.n_states, fail, 1.0 - lower.values)
-    upper_fail = certify_lower(chain, product.n_states, fail, ev_fail)
-    return lower.values, one_minus_up(upper_fail.values)
+    lower, _, p_hi = certify_strategy(chain, product.n_states, target, fail, ev)
+    return lower.values, p_hi
 
 
 def _check_precision(precision: float, what: str = "precision of synthesis") -> None:
