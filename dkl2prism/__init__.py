@@ -12,7 +12,9 @@ Stages (one subpackage each, read ``pipeline.py`` for the whole method):
     strategy        Controller: continuous state → action, tracking the DFA
     refine, validate, plots, io, cli
 
-Public verbs: ``load_task``, ``run_task``, ``load_run``; artifacts: ``Task``, ``Run``, ``Controller``.
+Public verbs: ``load_task``, ``run_task``, ``load_run``; artifacts: ``Task``, ``Run``, ``Controller``;
+``NO_ACTION`` (-1), what ``Controller.act`` returns where the strategy has no action (the run is decided, or
+was reached only through the ``truncated`` lump, where nothing is guaranteed).
 """
 
 from __future__ import annotations
@@ -24,9 +26,9 @@ from typing import TYPE_CHECKING, Any
 if TYPE_CHECKING:
     from dkl2prism.config import Task, load_task
     from dkl2prism.runner import Run, load_run, run_task
-    from dkl2prism.strategy import Controller
+    from dkl2prism.strategy import NO_ACTION, Controller
 
-__all__ = ["Controller", "Run", "Task", "__version__", "load_run", "load_task", "run_task"]
+__all__ = ["NO_ACTION", "Controller", "Run", "Task", "__version__", "load_run", "load_task", "run_task"]
 
 
 def __getattr__(name: str) -> Any:  # lazy: `import dkl2prism` stays cheap (no torch, no stormpy)
@@ -38,8 +40,8 @@ def __getattr__(name: str) -> Any:  # lazy: `import dkl2prism` stays cheap (no t
         from dkl2prism import runner
 
         return getattr(runner, name)
-    if name == "Controller":
-        from dkl2prism.strategy import Controller
+    if name in ("Controller", "NO_ACTION"):
+        from dkl2prism import strategy
 
-        return Controller
+        return getattr(strategy, name)
     raise AttributeError(f"module 'dkl2prism' has no attribute {name!r}")

@@ -62,18 +62,32 @@ def build_parser() -> argparse.ArgumentParser:
     a.add_argument("--n-test", type=int, default=100_000, help="test points (default 100000)")
     a.add_argument("--json", metavar="FILE", help="write the results as JSON to FILE")
 
-    e = sub.add_parser("export", help="write a run's IMDP as Storm DRN and/or PRISM explicit files",
-                       description="Export the IMDP of a finished run (the last refinement round).")
+    e = sub.add_parser("export", help="write a run's IMDP, product, strategy and properties for Storm and PRISM",
+                       description="Export a finished run (its last refinement round) for Storm and PRISM: the "
+                                   "IMDP (imdp.*), the product IMDP x DFA (product.*), the interval DTMC the "
+                                   "strategy induces on it (induced.*), the strategy with its certified bounds "
+                                   "(strategy.csv; strategy.sched in Storm's scheduler format) and PRISM properties "
+                                   "(product.props, induced.props): Pmin=? [F \"accept\"] on induced.* gives p_lo, "
+                                   "1 - Pmin=? [F \"fail\"] gives p_hi.")
     e.add_argument("run_dir", help="a run directory written by 'dkl2prism run'")
-    e.add_argument("--format", choices=["drn", "prism", "all"], default="all", help="file format (default all)")
+    e.add_argument("--format", choices=["drn", "prism", "all", "imdp"], default="all",
+                   help="drn: the Storm DRN files (.drn) and the strategy; prism: the PRISM files (.tra/.lab/.sta, "
+                        ".props) and the strategy; all (default): both; imdp: the IMDP alone, in both formats")
     e.add_argument("--to", metavar="DIR", help="output directory (default: the run directory)")
+    e.add_argument("--pad-choices", action="store_true",
+                   help="give every state of product.* as many choices as the state with the most (copies of "
+                        "its last choice; values unchanged), for readers that need it, e.g. IntervalMDP.jl")
 
     c = sub.add_parser("check", help="run the robust LTLf query with Storm on an existing IMDP file",
                        description="Read an IMDP (DRN with double-interval values, or a PRISM .tra with .lab and .sta "
                                    "beside it) whose state labels carry the formula's propositions; report the "
-                                   "certified robust lower/upper satisfaction probabilities and the optimality gap.")
-    c.add_argument("file", help="IMDP file: .drn, or .tra (with .lab and .sta beside it)")
-    c.add_argument("--formula", required=True, help="LTLf formula over the file's state labels, e.g. 'G(!b) & F(a)'")
+                                   "certified robust lower/upper satisfaction probabilities and the optimality gap. "
+                                   "Given a product.drn written by 'dkl2prism export' (no --formula needed), "
+                                   "check that p_lo and p_hi of the strategy.csv beside it are sound bounds for it "
+                                   "(certificate check) and report how close they are to the strategy's values.")
+    c.add_argument("file", help="IMDP file: .drn, or .tra (with .lab and .sta beside it); or an exported product.drn")
+    c.add_argument("--formula", help="LTLf formula over the file's state labels, e.g. 'G(!b) & F(a)' (required "
+                                     "unless the file is an exported product)")
     c.add_argument("--precision", type=float, default=1e-6,
                    help="below this a state counts as having no guarantee (default 1e-6); the bounds are certified")
     c.add_argument("--json", metavar="FILE", help="write per-state results as JSON")
@@ -197,7 +211,8 @@ def _dispatch(args: argparse.Namespace, rep: CliReporter) -> int:
     if args.command == "export":
         from dkl2prism.runner import export_run
 
-        for f in export_run(Path(args.run_dir), args.format, Path(args.to) if args.to else None):
+        for f in export_run(Path(args.run_dir), args.format, Path(args.to) if args.to else None,
+                            pad_choices=args.pad_choices):
             rep.info(f"wrote {f}")
         return 0
     if args.command == "check":

@@ -60,7 +60,7 @@ class ModelConfig:
 @dataclass(frozen=True)
 class AbstractionConfig:
     grid_step: tuple[float, ...] | None = None  # defaults to the system's grid step
-    truncation: float = 1e-9  # successors whose upper bound is below this are lumped (soundness.md §2)
+    truncation: float = 1e-9  # successors whose upper bound is below this are lumped (docs/soundness.md §2)
     # Sub-boxes per dimension on which each cell's network relaxation is also computed, for a tighter
     # output box (hull of theirs ∩ the cell's; bounds/crown.py: relax_network_split). None = one box per
     # cell. Costs prod(relax_split) CROWN passes per cell; refined cells are split the same way.

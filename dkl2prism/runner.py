@@ -94,10 +94,11 @@ def _code_digest(*parts: str) -> str:
     return h.hexdigest()[:16]
 
 
-def run_task(task: Task, out: Path, rep: Reporter | None = None, plots: bool = True) -> Run:
+def run_task(task: Task, out: str | Path, rep: Reporter | None = None, plots: bool = True) -> Run:
     """Run the task in ``out`` (created or resumed) and return the finished run."""
     from dkl2prism.io.rundir import RunDir
 
+    out = Path(out)
     rep = rep or Reporter()
     t_start = time.perf_counter()
     from dkl2prism.tuning import keep_freed_memory_for_reuse
@@ -114,11 +115,7 @@ def run_task(task: Task, out: Path, rep: Reporter | None = None, plots: bool = T
     rep.info(f"dkl2prism: task '{task.name}' ({task.system.name}, {task.model.kind}, formula {task.formula}) → {out}")
 
     # -- data + learning ------------------------------------------------------------------------
-    raw = task.raw
-    X = task.system.state_space
-    learn_key = _hash("learn", task.system.name, raw.get("system"), X.lower, X.upper, task.system.noise_var,
-                      list(task.system.action_names), raw.get("data", {}), dataclasses.asdict(task.model),
-                      task.seed, _file_digest(task.data_path()), _code_digest("learning", "data", "systems"))
+    learn_key = _learn_key(task)
     model_dir = out / "model"
     key_file = out / "model.key"  # which learn key the model in model/ was trained under
     model = None
@@ -177,7 +174,8 @@ def run_task(task: Task, out: Path, rep: Reporter | None = None, plots: bool = T
 
             summary["plots"] = plot_run(task, last.tables, out)
     pl.write_json(out / "summary.json", summary)
-    rd.write_manifest(["summary.json", "controller.npz", "imdp.drn", "imdp.tra", "imdp.sta", "imdp.lab"])
+    rd.write_manifest(["summary.json", "controller.npz", "imdp.drn", "imdp.tra", "imdp.sta", "imdp.lab",
+                       "imdp.cells.csv"])
     return Run(out, summary, last.tables)
 
 
@@ -219,11 +217,9 @@ class _Export:
         self.proc: Any = None
 
     def _write(self) -> None:
-        from dkl2prism.imdp.drn import write_drn
-        from dkl2prism.imdp.prism import write_prism
+        from dkl2prism.imdp.drn import write_drn_and_prism
 
-        write_drn(self.imdp, self.out / "imdp.drn")
-        write_prism(self.imdp, self.out / "imdp")
+        write_drn_and_prism(self.imdp, self.out / "imdp.drn", self.out / "imdp")
 
     def start(self, imdp: Any, background: bool = True) -> None:
         import multiprocessing as mp
@@ -402,6 +398,38 @@ def _calibration_warning(task: Task, model: Any, rep: Reporter) -> None:
         rep.warn("!" * 78)
 
 
+def _learn_key(task: Task) -> str:
+    """The learning stage's key: everything the learned model depends on. It hashes the *contents* of the
+    system file and of a pretrained model directory, not their names: an edited models/sys2d.py (or a
+    re-trained model at the same path) must not reuse the old model and its bounds."""
+    raw = task.raw
+    X = task.system.state_space
+    return _hash("learn", task.system.name, raw.get("system"), X.lower, X.upper, task.system.noise_var,
+                 list(task.system.action_names), raw.get("data", {}), dataclasses.asdict(task.model),
+                 task.seed, _file_digest(task.data_path()), _code_digest("learning", "data", "systems"),
+                 _file_digest(Path(task.system.source) if task.system.source else None),
+                 _tree_digest(_pretrained_dir(task)))
+
+
+def _pretrained_dir(task: Task) -> Path | None:
+    """The pretrained model directory the task names (relative to the task file), or None."""
+    if not task.model.pretrained:
+        return None
+    p = Path(task.model.pretrained)
+    return p if p.is_absolute() or not task.source else Path(task.source).parent / p
+
+
+def _tree_digest(root: Path | None) -> str | None:
+    """SHA-256 over the relative names and contents of every file under ``root`` (sorted), or None."""
+    if root is None or not root.is_dir():
+        return None
+    h = hashlib.sha256()
+    for f in sorted(q for q in root.rglob("*") if q.is_file()):
+        h.update(f.relative_to(root).as_posix().encode() + b"\0")
+        h.update(hashlib.sha256(f.read_bytes()).digest())
+    return h.hexdigest()
+
+
 def _file_digest(path: Path | None) -> str | None:
     if path is None:
         return None
@@ -439,36 +467,53 @@ def print_summary_table(summary: dict[str, Any]) -> str:
 # ---------------------------------------------------------------------------------------------------
 
 
-def export_run(run_dir: Path, fmt: str, to: Path | None) -> list[Path]:
-    """Re-export a finished run's IMDP (from its DRN, which is complete)."""
+def export_run(run_dir: Path, fmt: str, to: Path | None, pad_choices: bool = False) -> list[Path]:
+    """Re-export a finished run's IMDP (from its DRN, which is complete) and, unless ``fmt`` is "imdp", its
+    product, strategy and properties (:mod:`dkl2prism.export`): "drn" the DRN files, "prism" the PRISM
+    files, "all" both. The product is checked before anything is written."""
+    from dkl2prism.export import export_product, load_bundle
     from dkl2prism.imdp.drn import read_drn, write_drn
     from dkl2prism.imdp.prism import write_prism
     from dkl2prism.io.rundir import RunDir
 
+    if fmt not in ("drn", "prism", "all", "imdp"):
+        raise Dkl2PrismError(f"unknown export format {fmt!r}; choose drn, prism, all or imdp")
     RunDir.open(run_dir)
     src = run_dir / "imdp.drn"
     if not src.is_file():
         raise RunDirError(f"{run_dir} has no imdp.drn; re-run the task")
     imdp = read_drn(src)
+    # the product is built and checked first: a missing or mismatching controller fails before any file is written
+    bundle = load_bundle(run_dir) if fmt != "imdp" else None
     dest = to or run_dir
     dest.mkdir(parents=True, exist_ok=True)
     written = []
-    if fmt in ("drn", "all"):
+    if fmt in ("drn", "all", "imdp"):
         if dest.resolve() != run_dir.resolve():
             write_drn(imdp, dest / "imdp.drn")
         written.append(dest / "imdp.drn")
-    if fmt in ("prism", "all"):
+    if fmt in ("prism", "all", "imdp"):
         write_prism(imdp, dest / "imdp")
         written += [dest / "imdp.tra", dest / "imdp.sta", dest / "imdp.lab"]
+    if bundle is not None:
+        written += export_product(bundle, dest, drn=fmt in ("drn", "all"), prism=fmt in ("prism", "all"),
+                                  pad_choices=pad_choices)
     return written
 
 
-def check_file(path: Path, formula: str, precision: float, json_out: Path | None) -> str:
-    """Robust LTLf query with Storm on someone else's IMDP file."""
+def check_file(path: Path, formula: str | None, precision: float, json_out: Path | None) -> str:
+    """Robust LTLf query with Storm on someone else's IMDP file; on a product exported by ``dkl2prism export``
+    (product.drn), the strategy's bounds re-certified against the strategy.csv beside it."""
+    from dkl2prism.export.check import check_product, product_metadata
     from dkl2prism.synthesis import check_imdp
 
     if not path.is_file():
         raise Dkl2PrismError(f"{path} does not exist")
+    meta = product_metadata(path) if path.suffix == ".drn" else None
+    if meta is not None:
+        return check_product(path, meta, formula, json_out)
+    if formula is None:
+        raise Dkl2PrismError(f"{path} is not a product exported by dkl2prism: give the formula with --formula")
     if path.suffix == ".drn":
         from dkl2prism.imdp.drn import read_drn
 

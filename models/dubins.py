@@ -1,4 +1,4 @@
-"""Dubins car (paper experiment 1), exactly as in ../shared/design/benchmarks.md."""
+"""Dubins car (paper experiment 1), exactly as in docs/benchmarks.md."""
 
 import numpy as np
 

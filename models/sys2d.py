@@ -1,4 +1,4 @@
-"""Non-linear 2D benchmark (paper experiment 2), exactly as in ../shared/design/benchmarks.md."""
+"""Non-linear 2D benchmark (paper experiment 2), exactly as in docs/benchmarks.md."""
 
 import numpy as np
 

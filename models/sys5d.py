@@ -1,4 +1,4 @@
-"""Generic 5D system (paper's "2nd-order car"), exactly as in ../shared/design/benchmarks.md."""
+"""Generic 5D system (paper's "2nd-order car"), exactly as in docs/benchmarks.md."""
 
 import numpy as np
 

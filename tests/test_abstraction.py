@@ -110,21 +110,29 @@ def assert_rows_sound(
             np.testing.assert_allclose(p.sum(axis=1) + p_out, 1.0, atol=1e-12)
             kept = col < N
             pk = p[:, col[kept]]
-            below = (lo[kept] == TINY) & (pk < TINY)  # the deliberate rounding up
-            assert np.all((pk >= lo[kept]) | below), f"row {r}: a true mass below its lower bound"
+            # no raised lower bound anywhere: every stored lower bound is ≥ TINY and below the truth
+            assert np.all(lo[kept] >= TINY)
+            assert np.all(pk >= lo[kept]), f"row {r}: a true mass below its lower bound"
             assert np.all(pk <= hi[kept]), f"row {r}: a true mass above its upper bound"
-            io = int(np.flatnonzero(col == N)[0])
-            assert np.all((p_out >= lo[io]) | ((lo[io] == TINY) & (p_out < TINY)))
-            assert np.all(p_out <= hi[io])
+            has_out = bool(np.any(col == N))
             dropped_cells = np.setdiff1d(np.arange(N), col[kept])
             p_drop = p[:, dropped_cells].sum(axis=1)
+            if has_out:
+                io = int(np.flatnonzero(col == N)[0])
+                assert lo[io] >= TINY and np.all(p_out >= lo[io]) and np.all(p_out <= hi[io])
+                out_slack = (p_out - lo[io]).clip(min=0)
+            else:  # the outside entry's lower bound was below TINY: its mass is in the lump
+                stats_["moved_outside"] = stats_.get("moved_outside", 0) + 1
+                p_drop = p_drop + p_out
+                out_slack = np.zeros_like(p_out)
             if col[-1] == N + 1:
                 stats_["lumps"] += 1
                 delta, lump_hi = lo[-1], hi[-1]
                 assert 0 < delta <= LUMP_EPSILON and lump_hi >= LUMP_EPSILON
-                assert np.all(p_drop <= lump_hi), f"row {r}: dropped mass above the lump's upper bound"
-                # the mapping of storm.md: a shortfall below δ is taken from the kept successors' slack
-                slack = (pk - lo[kept]).clip(min=0).sum(axis=1) + (p_out - lo[io]).clip(min=0)
+                # (a lump of upper bound 1 holds any mass; the float sum of the sampled masses may read 1 + 1e-16)
+                assert np.all((p_drop <= lump_hi) | (lump_hi >= 1.0)), f"row {r}: dropped mass above the lump's upper bound"
+                # the mapping of docs/soundness.md §2: a shortfall below δ is taken from the kept successors' slack
+                slack = (pk - lo[kept]).clip(min=0).sum(axis=1) + out_slack
                 assert np.all(slack >= np.maximum(delta - p_drop, 0))
             else:
                 assert dropped_cells.size == 0  # no lump: nothing may be dropped

@@ -54,7 +54,7 @@ def test_sampled_points_inside_bounds(depth: int, width: int) -> None:
     assert np.all(R.out_lo <= R.out_hi)
     # 250 boxes x 200 points x 2 outputs = 1e5 checks per case
     assert check_sound(net, R, lo, hi, S=200, seed=depth) == 0
-    # float32 evaluation of the original network also stays inside (soundness.md §3: the margin)
+    # float32 evaluation of the original network also stays inside (docs/soundness.md §3: the margin)
     x = torch.from_numpy(0.5 * (lo + hi)).float()
     with torch.no_grad():
         g32 = random_net(depth + width, [d_in] + [width] * depth + [d_out])(x).double().numpy()

@@ -534,11 +534,14 @@ def test_help_through_the_console_script(root: Path) -> None:
 
 
 def test_usage_errors_exit_2(capsys: pytest.CaptureFixture[str]) -> None:
-    for argv in ([], ["frobnicate"], ["run"], ["check", "x.drn"], ["run", "t.toml", "--refinements", "many"]):
+    for argv in ([], ["frobnicate"], ["run"], ["run", "t.toml", "--refinements", "many"]):
         with pytest.raises(SystemExit) as exc:
             main(argv)
         assert exc.value.code == EXIT_BAD_INPUT
         assert "usage:" in capsys.readouterr().err
+    # --formula is optional (an exported product file needs none): a missing file is the error then
+    assert main(["check", "x.drn"]) == EXIT_BAD_INPUT
+    assert "x.drn does not exist" in capsys.readouterr().err
 
 
 def test_quiet_and_verbose_together_is_bad_input(capsys: pytest.CaptureFixture[str]) -> None:

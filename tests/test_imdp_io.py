@@ -12,7 +12,7 @@ import pytest
 from dkl2prism.errors import ImdpError
 from dkl2prism.imdp.drn import read_drn, write_drn
 from dkl2prism.imdp.model import IMDP, SINK_ACTION
-from dkl2prism.imdp.prism import prism_paths, read_prism, write_prism
+from dkl2prism.imdp.prism import cells_path, prism_paths, read_prism, write_prism
 
 try:
     import stormpy
@@ -55,6 +55,14 @@ def random_imdp(n_cells: int = 40, n_actions: int = 3, k: int = 6, dim: int = 2,
         n_cells=n_cells, special_states={name: n_cells + i for i, name in enumerate(special)},
         cell_lower=low if boxes else None, cell_upper=low + rng.random((n_cells, dim)) if boxes else None,
     )
+
+
+def grid_imdp() -> IMDP:
+    """random_imdp(4 cells, 2 actions, 3 successors) on the 2x2 grid of [0, 1]^2 (the .sta gets indices)."""
+    import dataclasses
+
+    lower = np.array([[0.0, 0.0], [0.5, 0.0], [0.0, 0.5], [0.5, 0.5]])
+    return dataclasses.replace(random_imdp(n_cells=4, n_actions=2, k=3), cell_lower=lower, cell_upper=lower + 0.5)
 
 
 def assert_same_imdp(a: IMDP, b: IMDP) -> None:
@@ -290,13 +298,19 @@ def test_names_that_cannot_be_written_are_refused(tmp_path: Path, change: dict, 
 
 
 def test_prism_round_trip_is_identical(tmp_path: Path) -> None:
-    m = random_imdp()
+    m = random_imdp()  # random boxes, on no common grid: the .sta gets the 'cell' variable
     paths = write_prism(m, tmp_path / "m")
-    assert paths == prism_paths(tmp_path / "m") == prism_paths(tmp_path / "m.tra")
+    assert paths[:3] == prism_paths(tmp_path / "m") == prism_paths(tmp_path / "m.tra")
+    assert paths[3] == cells_path(tmp_path / "m.sta") == tmp_path / "m.cells.csv"
+    assert (tmp_path / "m.sta").read_text().startswith("(special,cell)\n0:(0,0)\n1:(0,1)\n")
     assert_same_imdp(m, read_prism(tmp_path / "m"))
     m2 = random_imdp(n_cells=6, boxes=False, action_names=("phi=+0.50", "x%", "y"), special=("fail",))
-    write_prism(m2, tmp_path / "n")
+    assert len(write_prism(m2, tmp_path / "n")) == 3 and not (tmp_path / "n.cells.csv").exists()
     assert_same_imdp(m2, read_prism(tmp_path / "n"))
+    g = grid_imdp()
+    write_prism(g, tmp_path / "g")
+    assert (tmp_path / "g.sta").read_text().startswith("(special,x1_lo,x1_hi,x2_lo,x2_hi)\n")
+    assert_same_imdp(g, read_prism(tmp_path / "g"))
 
 
 def test_prism_text_layout_by_hand(tmp_path: Path) -> None:
@@ -306,14 +320,18 @@ def test_prism_text_layout_by_hand(tmp_path: Path) -> None:
              hi=np.array([0.5, 0.75, 1.0, 0.3, 0.9, 1.0]), propositions=("goal",), labels=(np.array([1]),),
              n_cells=2, special_states={"outside": 2}, cell_lower=np.array([[0.0, -1.0], [0.5, -1.0]]),
              cell_upper=np.array([[0.5, 1.0], [1.0, 1.0]]))
-    tra, lab, sta = write_prism(m, tmp_path / "m")
+    tra, lab, sta, _ = write_prism(m, tmp_path / "m")
     assert tra.read_text() == (
         "3 4 6\n0 0 0 [0.25,0.5] left\n0 0 2 [0.5,0.75] left\n0 1 1 [1,1] right\n"
         "1 0 0 [0.10000000000000001,0.29999999999999999] left\n1 0 1 [0.69999999999999996,0.90000000000000002] left\n"
         "2 0 2 [1,1] sink\n"
     )
     assert lab.read_text() == '0="init" 1="deadlock" 2="goal" 3="outside"\n0: 0\n1: 0 2\n2: 3\n'
-    assert sta.read_text() == "(special,x1_lo,x1_hi,x2_lo,x2_hi)\n0:(0,0,0.5,-1,1)\n1:(0,0.5,1,-1,1)\n2:(1,0,0,0,0)\n"
+    # grid: origin (0, -1), unit (0.5, 2) (the smallest widths); edges as indices on it
+    assert sta.read_text() == "(special,x1_lo,x1_hi,x2_lo,x2_hi)\n0:(0,0,1,0,1)\n1:(0,1,2,0,1)\n2:(1,0,0,0,0)\n"
+    assert cells_path(tmp_path / "m").read_text() == (
+        "# dkl2prism cells 1\n# origin,0,-1\n# unit,0.5,2\ncell,x1_lo,x1_hi,x2_lo,x2_hi\n0,0,0.5,-1,1\n1,0.5,1,-1,1\n"
+    )
     assert_same_imdp(m, read_prism(tmp_path / "m"))
 
 
@@ -327,19 +345,33 @@ def test_prism_text_layout_by_hand(tmp_path: Path) -> None:
         ("tra", 2, "0 1 2 [0.5,0.75] a0", "expected choice 0"),
         ("tra", 3, "0 0 2 [0.5,0.75] a1", "same action"),
         ("tra", 1, "6 24", "expected 3 non-negative integers"),
-        ("sta", 3, "1:(0,0.1,0.2,0.3)", "expected 4 ','"),
-        ("sta", 3, "2:(0,0.1,0.2,0.3,0.4)", "expected state 1"),
+        ("sta", 3, "1:(0,1,2,0)", "expected 4 ','"),
+        ("sta", 3, "2:(0,1,2,0,1)", "expected state 1"),
+        ("sta", 3, "1:(0,-1.875,2,0,1)", "'-1.875' is not an integer"),
+        ("sta", 3, "1:(0,0.5,2,0,1)", "older version: re-export it"),
+        ("sta", 6, "4:(1,0,0,0,1)", "a special state must have all grid indices 0"),
+        ("sta", 1, "(special,y1_lo,y1_hi)", "are not dkl2prism's"),
+        ("cells.csv", 1, "# dkl2prism cells 99", "newer dkl2prism"),
+        ("cells.csv", 1, "cell,x1_lo", "expected '# dkl2prism cells 1'"),
+        ("cells.csv", 2, "# origin,0", "expected '# origin,v_1,...,v_2'"),
+        ("cells.csv", 3, "# unit,0.5,-0.5", "all > 0"),
+        ("cells.csv", 4, "cell,x1_lo,x2_lo,x1_hi,x2_hi", "expected the column names"),
+        ("cells.csv", 6, "1,0.5,abc,0,0.5", "'abc' is not a number"),
+        ("cells.csv", 6, "1,0.5,1,0", "expected 4 ','"),
+        ("cells.csv", 6, "2,0.5,1,0,0.5", "expected cell 1"),
+        ("cells.csv", 6, "1,0.5,0.5,0,0.5", "lower < upper"),
+        ("cells.csv", 6, "1,0.5,1,0,1", "not at the grid indices of state 1"),
         ("lab", 2, "0: 0 9", "label indices below"),
     ],
 )
 def test_prism_malformed_line_names_file_and_line(tmp_path: Path, suffix: str, line_no: int, replacement: str,
                                                   message: str) -> None:
-    write_prism(random_imdp(n_cells=4, n_actions=2, k=3), tmp_path / "m")
+    write_prism(grid_imdp(), tmp_path / "m")
     path = tmp_path / f"m.{suffix}"
     lines = path.read_text().splitlines()
     lines[line_no - 1] = replacement
     path.write_text("\n".join(lines) + "\n")
-    pattern = rf"m\.{suffix}: line {line_no}: .*{_re(message)}"
+    pattern = rf"m\.{_re(suffix)}: line {line_no}: .*{_re(message)}"
     with pytest.raises(ImdpError, match=pattern):
         read_prism(tmp_path / "m")
 

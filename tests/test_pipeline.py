@@ -507,3 +507,23 @@ def test_validate_run_needs_a_simulator(data_run: Path) -> None:
 
     with pytest.raises(Dkl2PrismError, match="validation needs a simulator"):
         validate_run(data_run, cells=4, runs=5, horizon=10, seed=0, rep=Reporter(quiet=True))
+
+
+def test_the_readme_api_loop_runs_and_run_task_takes_a_str(tiny_run: Path, task: Task) -> None:
+    """README "Python API": run_task accepts a str (here: resuming the finished tiny run, every stage
+    cached), and the control loop stops at NO_ACTION (exported at the package level)."""
+    run = dkl2prism.run_task(task, str(tiny_run), Reporter(quiet=True), plots=False)
+    assert dkl2prism.NO_ACTION == NO_ACTION
+    ctrl = run.controller()
+    x = IN_NEITHER.copy()
+    ctrl.reset(x)
+    rng = np.random.default_rng(0)
+    steps = 0
+    while not ctrl.done and steps < 200:
+        a = ctrl.act(x)
+        if a == dkl2prism.NO_ACTION:
+            break
+        x = np.clip(task.system.step(x[None], a, rng)[0], task.system.state_space.lower,
+                    task.system.state_space.upper)
+        steps += 1
+    assert steps > 0

@@ -423,3 +423,34 @@ def test_code_digest_follows_the_source() -> None:
     assert a == runner._code_digest("bounds/kernel.py") and len(a) == 16
     assert a != runner._code_digest("bounds/crown.py")
     assert runner._code_digest("synthesis") != runner._code_digest("spec")  # folders: every .py file in them
+
+
+def test_the_learn_key_covers_the_system_file_and_a_pretrained_model(tmp_path):
+    """Stage keys hash contents, not names: editing models/<system>.py, or re-training the pretrained model
+    at the same path, gives a new learning key (so the model and every bound downstream are recomputed)."""
+    import shutil
+
+    from dkl2prism.config import load_task
+    from dkl2prism.runner import _learn_key
+
+    root = Path(__file__).resolve().parents[1]
+    (tmp_path / "models").mkdir()
+    (tmp_path / "specs").mkdir()
+    system = tmp_path / "models" / "sys2d.py"
+    shutil.copy(root / "models" / "sys2d.py", system)
+    shutil.copytree(root / "models" / "sys2d_s-dkl", tmp_path / "models" / "sys2d_s-dkl")
+    text = (root / "specs" / "sys2d_phi2_pretrained.toml").read_text()
+    spec = tmp_path / "specs" / "t.toml"
+    spec.write_text(text)
+    task = load_task(spec)
+    assert task.model.pretrained, "the pretrained spec must name a model directory"
+    key0 = _learn_key(task)
+    assert _learn_key(load_task(spec)) == key0  # deterministic
+    system.write_text(system.read_text() + "\n# edited\n")
+    key1 = _learn_key(load_task(spec))
+    assert key1 != key0
+    pre = Path(task.model.pretrained)
+    pre = pre if pre.is_absolute() else spec.parent / pre
+    victim = next(f for f in sorted(pre.rglob("*")) if f.is_file())
+    victim.write_bytes(victim.read_bytes() + b" ")
+    assert _learn_key(load_task(spec)) != key1

@@ -81,7 +81,8 @@ def random_imdp(n_cells, n_actions, n_succ, seed, zero_frac=0.0, width=0.5, prop
 
 
 def storm_md_example():
-    """storm.md: from cell 0, self-loop [0.9, 0.95], fail (cell 1, b) [0.02, 0.05], goal (cell 2, a) [0.03, 0.08].
+    """docs/model-checkers.md, the 3-state example:
+    from cell 0, self-loop [0.9, 0.95], fail (cell 1, b) [0.02, 0.05], goal (cell 2, a) [0.03, 0.08].
     P(F goal) = g / (g + f): max 0.08 / 0.10 = 0.8, min 0.03 / 0.08 = 0.375."""
     rows = {0: {"go": {0: (0.9, 0.95), 1: (0.02, 0.05), 2: (0.03, 0.08)}}}
     return imdp_from_rows(rows, 3, {"a": [2], "b": [1]})
@@ -143,7 +144,7 @@ def test_storm_maximize_is_below_the_truth_and_refuses_zero_lower_bounds():
     labels = {"goal": np.array([2]), "fail": np.array([1])}
     model = build_storm_model(imdp.row_group, imdp.row_ptr, imdp.col, imdp.lo, imdp.hi, labels)
     v, _ = check_reachability(model, "goal", "MAXIMIZE", precision=1e-2)
-    assert v[0] < 0.8  # storm.md: Storm's MAXIMIZE P(F goal) is an under-approximation, not an upper bound
+    assert v[0] < 0.8  # Storm's MAXIMIZE P(F goal) under-approximates (docs/model-checkers.md)
     lo = imdp.lo.copy()
     lo[1] = 0.0
     zero = build_storm_model(imdp.row_group, imdp.row_ptr, imdp.col, lo, imdp.hi, labels)

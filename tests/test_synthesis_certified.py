@@ -46,7 +46,8 @@ def random_dtmc(n: int, k: int, seed: int, exit_scale: float = 1.0) -> IMDP:
 
 
 def test_storm_md_example_by_hand():
-    """storm.md: self-loop [0.9, 0.95], fail [0.02, 0.05], goal [0.03, 0.08]: min P(F goal) = 0.03 / 0.08."""
+    """docs/model-checkers.md, the 3-state example:
+    self-loop [0.9, 0.95], fail [0.02, 0.05], goal [0.03, 0.08]: min P(F goal) = 0.03 / 0.08."""
     m = dtmc([{0: (0.9, 0.95), 1: (0.02, 0.05), 2: (0.03, 0.08)}, {}, {}])
     r = certified_min_reachability(m, np.array([2]))
     assert r.certified

@@ -1,4 +1,4 @@
-"""The IMDP abstraction of a learned model over a partition (paper §IV; soundness.md §1-2)."""
+"""The IMDP abstraction of a learned model over a partition (paper §IV; docs/soundness.md §1-2)."""
 
 from dkl2prism.abstraction.builder import (
     LUMP_EPSILON,

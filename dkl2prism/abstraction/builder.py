@@ -1,4 +1,4 @@
-"""The IMDP abstraction: one interval row per (cell, action), sparse, sound (paper §IV; soundness.md §1-2).
+"""The IMDP abstraction: one interval row per (cell, action), sparse, sound (paper §IV; docs/soundness.md §1-2).
 
 States: the partition's cells 0..N−1, then ``outside`` (N, leaving X) and ``truncated`` (N+1, the lump
 of dropped successors). Both special states are absorbing (one SINK_ACTION self-loop [1, 1]).
@@ -22,14 +22,26 @@ total variance s² = v + noise per dimension:
   1 − Σ kept lower bounds) with ε = LUMP_EPSILON = 1e-300. Every distribution of the untruncated row
   maps to one of the new row that moves mass only into ``truncated`` (value 0 for p̌, 1 for p̂), taking
   any shortfall below δ from the kept successors' slack — which exists because δ ≤ 1 − Σ kept lower.
-  So p̌ (lump = failure) and p̂ (lump = success) both stay sound (storm.md). ε is tiny so that the
+  So p̌ (lump = failure) and p̂ (lump = success) both stay sound (docs/soundness.md §2). ε is tiny so that the
   forced δ costs nothing measurable, and positive so that Storm accepts the row. If rounding made
   Σ kept lower > 1 − δ, the row's largest lower bound is lowered (loosening a lower bound is sound).
   A row that dropped nothing (all of X enumerated, nothing under the threshold) has no lump entry.
 
-Every lower bound is positive (soundness.md §2, storm.md): a positive true lower bound below the
-smallest normal double is stored as that double (the one deliberate rounding up, see
-dkl2prism.bounds.transitions).
+No lower bound is ever raised. Storm and PRISM need every stored lower bound to be positive (graph
+preservation), and a true lower bound can be below the smallest normal double TINY = 2.2e-308 (a cell 40
+standard deviations from the mean box's far end). Storing TINY there is *unsound* for unbounded
+reachability in exact arithmetic: where every exit of a cell is below TINY, the forced TINY fixes the
+ratio between the exits, and that ratio is the value (X = [0, 1], a = [.5, 1], mean box [0.2, 0.471],
+noise 2.5e-5: the stored row gave P(F a) = 1/3 exactly, the model ≈ 1e-434; tests/test_export_exact.py).
+So a successor whose certified lower bound is below TINY — a cell, or ``outside`` — is *moved into the
+lump*: its entry is left out of the row and its upper bound is added to the lump's. That is the
+truncation argument above verbatim: every distribution of the row maps to one of the new row that moves
+that successor's mass (at most its upper bound) into ``truncated``, a failure for p̌ and a success for
+p̂; no stored lower bound exceeds the true one, and the files are sound as models in exact arithmetic.
+For ``outside`` (a failure either way) p̌ does not change at all and p̂ only by the mass that the floor
+forced before; on the demo, refined 2D and Dubins IMDPs no cell entry had a lower bound below TINY and
+Q^yes/Q^no were unchanged (measured 2026-12-17). The cost is a looser p̌ where the mean box is wide against
+the noise and a successor's lower bound is below TINY while its upper bound is not small.
 
 Refinement: :func:`build_rows` computes the rows of any subset of cells against the full partition, and
 :func:`rebuild_after_split` reuses every row of an unsplit cell whose box is unchanged and none of whose
@@ -424,7 +436,7 @@ def _outside_bounds(
 ) -> tuple[np.ndarray, np.ndarray]:
     """[1 − max T(X|x), 1 − min T(X|x)] per row, from the per-dimension masses outside X_d."""
     o_lo, o_hi = outside_terms(index.x_lo, index.x_hi, m_lo, m_hi, s_lo, s_hi)
-    return complement_product_bounds(o_lo, o_hi, axis=1)
+    return complement_product_bounds(o_lo, o_hi, axis=1, floor=0.0)  # below TINY: moved to the lump
 
 
 def _unlisted_bound(
@@ -495,6 +507,7 @@ def _rows_chunk(
             m_hi[:, d, None],
             s_lo[:, d, None],
             s_hi[:, d, None],
+            floor=0.0,  # a product of factors floored at TINY would not be a lower bound
         )
         t_lo.append(lo_d.reshape(-1))
         t_hi.append(hi_d.reshape(-1))
@@ -507,9 +520,21 @@ def _rows_chunk(
         rk, ck, hk, lk, dropped_sum, dropped_cnt, n_candidates = _candidates_gather(
             index, N, g0, g1, i0, width, t_lo, t_hi, truncation
         )
+    # Successors whose certified lower bound is below the smallest normal double (the outside state
+    # included) join the lump instead of being stored with a raised lower bound (module docstring).
+    unnormal = lk < TINY
+    if unnormal.any():
+        dropped_sum = dropped_sum + np.bincount(rk[unnormal], weights=hk[unnormal], minlength=Rc)
+        dropped_cnt = dropped_cnt + np.bincount(rk[unnormal], minlength=Rc)
+        normal = ~unnormal
+        rk, ck, hk, lk = rk[normal], ck[normal], hk[normal], lk[normal]
+    out_kept = out_lo >= TINY
+    dropped_sum = dropped_sum + np.where(out_kept, 0.0, out_hi)
+    dropped_cnt = dropped_cnt + ~out_kept
+    out_lo = np.where(out_kept, out_lo, 0.0)  # a moved outside entry has no lower bound in the row
     n_dropped = int(dropped_cnt.sum())
 
-    # the lump: everything dropped or not enumerated
+    # the lump: everything dropped, moved or not enumerated
     kept_cnt = np.bincount(rk, minlength=Rc)
     lump_up = (dropped_sum * (1.0 + EPS * (dropped_cnt + 2)) + unlisted_hi) * (1.0 + 2.0 * EPS)
     need_lump = (dropped_cnt > 0) | (unlisted_hi > 0)
@@ -521,6 +546,7 @@ def _rows_chunk(
     room = _room(lo_sum, kept_cnt)
     bad = room < need
     if bad.any():
+        # (a moved outside entry has out_lo 0 and is never the largest: kept lower bounds are ≥ TINY)
         lk, out_lo = _make_room(rk, lk, out_lo, kept_cnt, bad, need - room + need)
         lo_sum = np.bincount(rk, weights=lk, minlength=Rc) + out_lo
         room = _room(lo_sum, kept_cnt)
@@ -529,8 +555,8 @@ def _rows_chunk(
             raise ImdpError(f"internal error: row {r} of a chunk cannot fit its lower bounds (please report)")
     delta = np.minimum(need, room)
 
-    # assemble rows: kept cells (ascending), outside (N), truncated (N + 1)
-    counts = kept_cnt + 1 + need_lump
+    # assemble rows: kept cells (ascending), outside (N) where kept, truncated (N + 1)
+    counts = kept_cnt + out_kept + need_lump
     ptr = np.concatenate([[0], np.cumsum(counts)]).astype(np.int64)
     E = int(ptr[-1])
     col = np.empty(E, dtype=np.int64)
@@ -540,9 +566,10 @@ def _rows_chunk(
     pos = ptr[rk] + (np.arange(rk.size) - first_kept[rk])
     col[pos], lo[pos], hi_out[pos] = ck, lk, hk
     p_out = ptr[:-1] + kept_cnt
-    col[p_out], lo[p_out], hi_out[p_out] = N, out_lo, out_hi
+    ko = np.flatnonzero(out_kept)
+    col[p_out[ko]], lo[p_out[ko]], hi_out[p_out[ko]] = N, out_lo[ko], out_hi[ko]
     lr = np.flatnonzero(need_lump)
-    p_lump = p_out[lr] + 1
+    p_lump = p_out[lr] + out_kept[lr]
     col[p_lump], lo[p_lump], hi_out[p_lump] = N + 1, delta[lr], lump_hi[lr]
     return (counts, col, lo, hi_out, lump_hi), n_candidates, n_dropped
 
@@ -592,7 +619,7 @@ def _candidates_dense(
         jd = idx[d + 1]
         lo *= t_lo[d].reshape(Rc, int(width[d]))[rk, jd]
         gm.append(g0[rk, d] + jd)
-    lk = np.clip(lo * (1.0 - REL_SPECIAL), TINY, 1.0)  # Π of lower bounds, rounded down
+    lk = np.minimum(lo * (1.0 - REL_SPECIAL), 1.0)  # Π of lower bounds, rounded down (may be < TINY)
     ck = np.asarray(np.ravel_multi_index(tuple(gm), tuple(index.grid_shape)), dtype=np.int64)
     dropped_cnt = n_valid - np.bincount(rk, minlength=Rc)
     return rk, ck, hk, lk, dropped_sum, dropped_cnt, int(n_valid.sum())
@@ -647,7 +674,7 @@ def _candidates_gather(
     lo_f = np.empty((n, rk.size))
     for d in range(n):
         lo_f[d] = t_lo[d][rk * width[d] + (index.iv[ck, d] - i0[rk, d])]
-    lk = np.clip(np.prod(lo_f, axis=0) * (1.0 - REL_SPECIAL), TINY, 1.0)  # Π of lower bounds, rounded down
+    lk = np.minimum(np.prod(lo_f, axis=0) * (1.0 - REL_SPECIAL), 1.0)  # Π of lower bounds, rounded down
     del lo_f
     if not index.plain:  # columns ascending within each row
         o = np.argsort(rk * N + ck, kind="stable")

@@ -18,7 +18,7 @@ and so on down to x. Pre-activation bounds [l_k, u_k] of the hidden layers are f
 hidden layer is itself the output of a shorter network), intersected with interval arithmetic (IBP).
 
 Boxes are a batch axis (chunked to bound memory). Everything is float64; the exact-arithmetic bounds are
-then widened by a margin that covers float64 rounding (soundness.md §3): with mag_k the magnitude bound
+then widened by a margin that covers float64 rounding (docs/soundness.md §3): with mag_k the magnitude bound
 mag_0 = max(|lower|, |upper|), mag_k = |W_k| mag_{k-1} + |b_k|, every rounding error in evaluating g or the
 bounds is far below 1e-10 * (1 + mag_K) for any realistic depth and width (it is ~ depth * width * 2^-53).
 """

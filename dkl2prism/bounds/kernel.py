@@ -8,7 +8,7 @@ For one output dimension the GP part is, in standardised units (posterior.py),
 and the state-space posterior is mean = m0 + out_shift + out_scale * mu, variance = var_scale * var.
 Each cell is first mapped to a box of kernel inputs z (the cell itself, the network's output box, or one
 output's interval, from the CROWN relaxation). On a box with centre c and half-widths h we intersect
-several sound enclosures (soundness.md §4):
+several sound enclosures (docs/soundness.md §4):
 
 mean
   * per-term intervals: k(z, z_i) lies between its values at the box point nearest to and farthest

@@ -1,4 +1,4 @@
-"""Exact, outward-rounded bounds on one-dimensional Gaussian interval masses (soundness.md §1, §2).
+"""Exact, outward-rounded bounds on one-dimensional Gaussian interval masses (docs/soundness.md §1, §2).
 
 For an interval [a, b] (a < b, either end may be infinite) let
 
@@ -38,11 +38,17 @@ covering (i) the special functions' relative error (Cephes/xsf document peaks of
 upper bounds value + err + TINY rounded toward +∞, both clipped to [0, 1]. Upper bounds at an
 approximate s* lose only O(δ²) (s* is a stationary point), far inside REL_SPECIAL.
 
-The one deliberate rounding up: every lower bound is stored as at least TINY = 2.2250738585072014e-308,
-the smallest normal double. True lower bounds are positive (a Gaussian integral minimised over a compact
-box), Storm refuses zero lower bounds (storm.md), and a true lower bound below TINY is stored as TINY; the
-effect on any probability is at most horizon × row length × TINY. Upper bounds are padded by TINY so
-that lower ≤ upper always holds and underflowed upper bounds stay above the truth.
+Lower bounds may come out below TINY = 2.2250738585072014e-308 (the smallest normal double) or as 0:
+``floor`` says what to store then. The abstraction asks for 0 (a true lower bound, if a useless one) and
+moves such successors into its ``truncated`` lump instead of raising their lower bound
+(dkl2prism.abstraction.builder explains why a raised lower bound is unsound for unbounded reachability).
+The stand-alone functions :func:`gaussian_interval_mass` and :func:`gaussian_outside_mass` keep the
+default floor TINY and say so. Upper bounds are padded by TINY so that lower ≤ upper always holds and
+underflowed upper bounds stay above the truth.
+
+Every bound formed here carries a relative margin of at least REL_SPECIAL beyond its proof and one
+``nextafter`` step, far more than the ≤ ½-ulp error of the 17-significant-digit decimal that the exported
+files hold; so the decimals in the files are bounds too.
 """
 
 from __future__ import annotations
@@ -191,8 +197,9 @@ def gaussian_interval_mass(
 
     v_lo, v_hi are TOTAL variances (posterior variance + noise variance). All arguments broadcast; a
     may be −∞ and b +∞ (half-lines). The bounds are the exact extrema rounded outward: p_lo is rounded
-    down but stored as at least the smallest normal double (the true minimum is positive), p_hi is
-    rounded up; both lie in [0, 1] and p_lo ≤ p_hi.
+    down but stored as at least the smallest normal double TINY — a deliberate rounding *up* where the
+    true minimum is below TINY, so do not use these lower bounds where that matters (the abstraction does
+    not: it uses floor 0); p_hi is rounded up; both lie in [0, 1] and p_lo ≤ p_hi.
     """
     arrs = [np.asarray(t, dtype=np.float64) for t in (a, b, m_lo, m_hi, v_lo, v_hi)]
     try:
@@ -272,17 +279,18 @@ def product_bounds(
 
 
 def complement_product_bounds(
-    out_lo: np.ndarray, out_hi: np.ndarray, axis: int = -1
+    out_lo: np.ndarray, out_hi: np.ndarray, axis: int = -1, floor: float = TINY
 ) -> tuple[np.ndarray, np.ndarray]:
     """Bounds on 1 − Π_d (1 − o_d) given bounds on each o_d (e.g. the probability of leaving X).
 
     Computed as −expm1(Σ_d log1p(−o_d)), without cancellation for small o_d; 1 − Π(1 − o) increases in
     every o_d, so the bounds of the o_d give the bounds of the result. Relative margin REL_SPECIAL·4
-    covers log1p, the sum and expm1 (see the module docstring).
+    covers log1p, the sum and expm1 (see the module docstring). Lower bounds are stored as at least
+    ``floor`` (0 keeps them sound when the true value is below TINY).
     """
     with np.errstate(divide="ignore"):
         lo = -np.expm1(np.sum(np.log1p(-np.minimum(out_lo, 1.0)), axis=axis))
         hi = -np.expm1(np.sum(np.log1p(-np.minimum(out_hi, 1.0)), axis=axis))
     lo = lo * (1.0 - 4.0 * REL_SPECIAL)
     hi = hi * (1.0 + 4.0 * REL_SPECIAL) + TINY
-    return np.clip(lo, TINY, 1.0), np.clip(hi, TINY, 1.0)
+    return np.clip(lo, floor, 1.0), np.clip(hi, TINY, 1.0)

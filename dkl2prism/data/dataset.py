@@ -85,7 +85,7 @@ class Dataset:
 
 
 def simulate(system: System, n_per_action: int, seed: int) -> Dataset:
-    """x uniform over X per dimension, y = f_a(x) + v (benchmarks.md), n_per_action points per action."""
+    """x uniform over X per dimension, y = f_a(x) + v (docs/benchmarks.md), n_per_action points per action."""
     rng = np.random.default_rng(seed)
     X = system.state_space
     xs, us, ys = [], [], []

@@ -29,12 +29,15 @@ What a file written by :func:`write_drn` contains (the README can copy this):
   Storm) is read with every state a cell, actions and propositions in order of first appearance
   and the ``init`` label dropped.
 
-Speed: the text is produced by one ``%``-format call per chunk of rows (no Python statement per
-transition) and read back by vectorised byte scans; see tests/test_imdp_io.py for the figures.
+Speed: the text is produced by vectorised numpy code, byte-identical to ``'%.17g'``/``'%d'``
+(dkl2prism/imdp/textformat.py; no Python statement per transition; figures in
+benchmarks/results/export_speed.json) and read back by vectorised byte scans (tests/test_imdp_io.py).
 """
 
 from __future__ import annotations
 
+import contextlib
+import contextvars
 import os
 import re
 import warnings
@@ -44,6 +47,7 @@ from pathlib import Path
 import numpy as np
 
 from dkl2prism.errors import ImdpError
+from dkl2prism.imdp import textformat as tf
 from dkl2prism.imdp.model import IMDP, SINK_ACTION
 from dkl2prism.io.atomic import atomic_path
 
@@ -139,17 +143,29 @@ def interleave(*columns: np.ndarray) -> tuple[object, ...]:
     return tuple(flat)
 
 
-def format_boxes(start: str, sep: str, close: str, ids: np.ndarray, lower: np.ndarray, upper: np.ndarray) -> str:
-    """Lines ``start % i``, then ``sep lo_1 sep hi_1 ... close`` with 17-digit floats: one format call.
+def format_box_bytes(start: bytes, after_id: bytes, sep: bytes, close: bytes, ids: np.ndarray, lower: np.ndarray,
+                     upper: np.ndarray) -> bytes:
+    """Lines ``start i after_id sep lo_1 sep hi_1 ... close`` with ``%.17g`` floats, vectorised (textformat)."""
+    fields: list[tf.Field] = [start, tf.ints(np.asarray(ids)), after_id]
+    for d in range(lower.shape[1]):
+        fields += [sep, tf.floats(lower[:, d]), sep, tf.floats(upper[:, d])]
+    fields.append(close + b"\n")
+    return bytes(tf.Lines(len(ids), [f for f in fields if not isinstance(f, bytes) or f]).tobytes())
 
-    ``start`` holds the one ``%d`` of the cell index (e.g. ``"//#box %d"`` or ``"%d:(0"``).
-    """
-    n = lower.shape[1]
-    template = start + (sep + FLOAT_FMT) * (2 * n) + close + "\n"
-    cols: list[np.ndarray] = [ids]
-    for d in range(n):
-        cols += [lower[:, d], upper[:, d]]
-    return (template * len(ids)) % interleave(*cols)
+
+def format_boxes(start: str, sep: str, close: str, ids: np.ndarray, lower: np.ndarray, upper: np.ndarray) -> str:
+    """Lines ``start % i``, then ``sep lo_1 sep hi_1 ... close`` with 17-digit floats.
+
+    ``start`` holds the one ``%d`` of the cell index (e.g. ``"//#box %d"`` or ``"%d:(0"``)."""
+    before, mark, after = start.partition("%d")
+    if not mark or "%" in before + after or len(ids) == 0 or np.min(ids) < 0:  # not that layout: %-format
+        template = start + (sep + FLOAT_FMT) * (2 * lower.shape[1]) + close + "\n"
+        cols: list[np.ndarray] = [ids]
+        for d in range(lower.shape[1]):
+            cols += [lower[:, d], upper[:, d]]
+        return (template * len(ids)) % interleave(*cols)
+    return format_box_bytes(before.encode(), after.encode(), sep.encode(), close.encode(), ids, lower,
+                            upper).decode("utf-8")
 
 
 # ---------------------------------------------------------------------------------------------------
@@ -182,42 +198,73 @@ def _drn_model_header(imdp: IMDP) -> str:
 
 
 def _drn_rows_text(imdp: IMDP, r0: int, r1: int, state_lines: np.ndarray, action_lines: np.ndarray) -> str:
-    # One template per row: its action line, then one DRN_ENTRY per successor; the state line is
-    # prepended to the first row of each state. The numbers then fill the joined template at once.
-    counts = np.diff(imdp.row_ptr[r0 : r1 + 1])
-    rows = action_lines[imdp.row_action[r0:r1] + 1] + np.full(r1 - r0, DRN_ENTRY, dtype=object) * counts
-    first = imdp.row_group[:-1]
-    starts = first[(first >= r0) & (first < r1)]
-    states = np.searchsorted(imdp.row_group, starts, side="right") - 1
-    rows[starts - r0] = state_lines[states] + rows[starts - r0]
-    e0, e1 = int(imdp.row_ptr[r0]), int(imdp.row_ptr[r1])
-    return "".join(rows.tolist()) % interleave(imdp.col[e0:e1], imdp.lo[e0:e1], imdp.hi[e0:e1])
+    """The DRN text of rows r0..r1-1 (compatibility wrapper of :func:`textformat.drn_rows`).
+
+    ``state_lines``: (n_states,) 'state i labels\\n' strings; ``action_lines``: '\\taction NAME\\n' for
+    the sink row then each action, with '%' doubled (as the former %-template writer took them)."""
+    states = np.searchsorted(imdp.row_group, np.arange(r0, r1), side="right") - 1
+    used = np.unique(states)  # only the states of these rows are converted
+    table = tf.Table.of([str(t) for t in state_lines[used].tolist()])
+    full = np.zeros((imdp.n_states, table.text.shape[1]), dtype=np.uint8)
+    full[used] = table.text
+    length = np.zeros(imdp.n_states, dtype=np.int64)
+    length[used] = table.length
+    actions = tf.Table.of([str(t).replace("%%", "%") for t in action_lines.tolist()])
+    return tf.drn_rows(imdp, r0, r1, tf.Table(full, length), actions).decode("utf-8")
 
 
-def write_drn(imdp: IMDP, path: str | os.PathLike[str]) -> Path:
+def write_drn(imdp: IMDP, path: str | os.PathLike[str], tra_path: str | os.PathLike[str] | None = None) -> Path:
     """Write ``imdp`` to ``path`` in Storm's DRN format (atomically). Returns the path.
 
     Storm reads it with ``stormpy.build_model_from_drn[stormpy.Interval](path, options=opts)``
     (``opts.build_choice_labeling = True`` keeps the action names). See the module docstring for the
-    naming of labels, actions and special states.
+    naming of labels, actions and special states. With ``tra_path``, the PRISM ``.tra`` file of
+    :func:`dkl2prism.imdp.prism.write_prism` is written in the same pass (each bound is formatted
+    once for both files); the caller writes the ``.lab`` and ``.sta`` files.
     """
     check_file_names(imdp)
     path = Path(path)
-    ids = np.arange(imdp.n_states).astype(str).astype(object)
-    state_lines = _obj(["state "] * imdp.n_states) + ids + state_label_strings(imdp, with_init=True) + "\n"
-    # index a+1: the sink row (a = -1) maps to position 0
-    action_lines = _obj([f"\taction {_esc(imdp.action_name(a))}\n" for a in range(-1, len(imdp.action_names))])
-    with atomic_path(path) as tmp, open(tmp, "w", encoding="utf-8", newline="\n") as f:
-        f.write(_drn_header(imdp))
+    states = tf.drn_state_table(imdp, state_label_strings(imdp, with_init=True))
+    actions = tf.drn_action_table(imdp)
+    ends = tf.tra_action_table(imdp)
+    with contextlib.ExitStack() as stack:
+        tmp = stack.enter_context(atomic_path(path))
+        f = stack.enter_context(open(tmp, "wb"))
+        g = None
+        if tra_path is not None:
+            g = stack.enter_context(open(stack.enter_context(atomic_path(Path(tra_path))), "wb"))
+            g.write(f"{imdp.n_states} {imdp.n_rows} {imdp.n_transitions}\n".encode())
+        f.write(_drn_header(imdp).encode("utf-8"))
         if imdp.cell_lower is not None and imdp.cell_upper is not None:
-            for c0 in range(0, imdp.n_cells, CHUNK_ENTRIES // 4):
-                c1 = min(imdp.n_cells, c0 + CHUNK_ENTRIES // 4)
-                f.write(format_boxes("//#box %d", " ", "", np.arange(c0, c1), imdp.cell_lower[c0:c1],
-                                     imdp.cell_upper[c0:c1]))
-        f.write(_drn_model_header(imdp))
-        for r0, r1 in row_chunks(imdp.row_ptr, imdp.n_rows):
-            f.write(_drn_rows_text(imdp, r0, r1, state_lines, action_lines))
+            for c0 in range(0, imdp.n_cells, tf.WRITE_CHUNK // 4):
+                c1 = min(imdp.n_cells, c0 + tf.WRITE_CHUNK // 4)
+                f.write(format_box_bytes(b"//#box ", b"", b" ", b"", np.arange(c0, c1), imdp.cell_lower[c0:c1],
+                                         imdp.cell_upper[c0:c1]))
+        f.write(_drn_model_header(imdp).encode("utf-8"))
+        for r0, r1 in row_chunks(imdp.row_ptr, imdp.n_rows, tf.WRITE_CHUNK):
+            nums = tf.RowFloats.of(imdp, r0, r1)  # each bound formatted once for both files
+            f.write(tf.drn_rows(imdp, r0, r1, states, actions, nums))
+            if g is not None:
+                g.write(tf.tra_rows(imdp, r0, r1, ends, nums))
     return path
+
+
+# set by write_drn_and_prism: the DRN path that prism._write_tra writes in the same pass as the .tra file
+DRN_WITH_TRA: contextvars.ContextVar[Path | None] = contextvars.ContextVar("DRN_WITH_TRA", default=None)
+
+
+def write_drn_and_prism(imdp: IMDP, drn_path: str | os.PathLike[str],
+                        base_path: str | os.PathLike[str]) -> tuple[Path, ...]:
+    """:func:`write_drn` and :func:`dkl2prism.imdp.prism.write_prism` with one pass over the transitions:
+    each bound is formatted once for the DRN and the .tra file. The same bytes as the two calls.
+    Returns the paths (the DRN's first, then write_prism's)."""
+    from dkl2prism.imdp import prism
+
+    token = DRN_WITH_TRA.set(Path(drn_path))
+    try:
+        return (Path(drn_path), *prism.write_prism(imdp, base_path))
+    finally:
+        DRN_WITH_TRA.reset(token)
 
 
 # ---------------------------------------------------------------------------------------------------

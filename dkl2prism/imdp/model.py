@@ -3,7 +3,7 @@
 Layout (CSR, like Storm's row-grouped sparse matrix):
 - states 0..n_cells-1 are the partition's cells (boxes in ``cell_lower``/``cell_upper``); the special
   states follow, named in ``special_states`` (e.g. "outside" = leaving X, "truncated" = the lump of
-  successors dropped by truncation, soundness.md §2). Special states are absorbing.
+  successors dropped by truncation, docs/soundness.md §2). Special states are absorbing.
 - the rows (choices) of state s are ``row_group[s] .. row_group[s+1]-1``; ``row_action[r]`` is an index
   into ``action_names`` or ``SINK_ACTION`` (-1) for the single self-loop of an absorbing state.
 - the entries of row r are ``row_ptr[r] .. row_ptr[r+1]-1``: successor ``col``, interval [``lo``, ``hi``],

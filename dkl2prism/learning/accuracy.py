@@ -95,7 +95,7 @@ def run_accuracy(task: Task, kinds: list[str], n_test: int = 100_000, seed: int 
         model = train_model(mcfg, system, d_a, d_pred, d_hold, task.seed, progress)
         # One prediction serves all three variants: they differ only in the variance's scale or floor.
         # The default calibration (applied in the model) is the additive floor; the inflation factor
-        # (calibration.md's simple fix) is recomputed on the same held-out set for comparison.
+        # (docs/calibration.md's simple fix) is recomputed on the same held-out set for comparison.
         x, f = _test_points(system, action, n_test, seed)
         mu, var_raw = model.uncalibrated().predict(x, action)
         raw = _figures(model, action, mu, var_raw, f)

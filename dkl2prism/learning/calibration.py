@@ -1,4 +1,4 @@
-"""Held-out variance inflation: make the model's 2σ intervals honest (calibration.md).
+"""Held-out variance inflation: make the model's 2σ intervals honest (docs/calibration.md).
 
 Naive DKL is over-confident: the network feature map places distant states next to each other, so
 the GP believes it has data where it has none. The fix, per action a and output dimension j, is one
@@ -33,7 +33,7 @@ A better fix, measured but not applied (it needs one more field in the posterior
 The moment estimate matters because the 2σ test on *noisy* targets is weak when var ≪ σ_v²: a quantile
 of e + v is dominated by the noise v, while the mean of (y - μ)² - σ_v² estimates E[(f - μ)²] without
 bias (the known noise is subtracted exactly); the 2-standard-error margin makes it an upper confidence
-bound. Measured (calibration.md set-up; S-DKL, action 0, 50,000 test points against f): 2D inflation
+bound. Measured (docs/calibration.md set-up; S-DKL, action 0, 50,000 test points against f): 2D inflation
 err_σ 0.0296 / coverage 0.942; floor err_σ 0.0145 / coverage 0.967. Dubins: see the report.
 
 Why an additive floor fits DKL better: DKL's error is mostly the frozen network's own error

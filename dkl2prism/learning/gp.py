@@ -10,7 +10,7 @@ marginal log-likelihoods
     -log p(t | Z) = 1/2 t^T (K + s_n I)^{-1} t + 1/2 log det(K + s_n I) + m/2 log 2 pi,
 
 so each GP's gradient is its own. The likelihood noise s_n starts at the known noise variance in
-standardised units, noise_var / out_scale^2 (calibration.md: initialising it there is what keeps the
+standardised units, noise_var / out_scale^2 (docs/calibration.md: initialising it there is what keeps the
 fit from explaining the data as noise).
 
 After training, alpha = (K + s_n I)^{-1} t and L = chol(K + s_n I) are recomputed here in float64 from

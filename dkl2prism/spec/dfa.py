@@ -1,7 +1,7 @@
 """LTLf → DFA through MONA (ltlf2dfa builds the MONA program, we run MONA and read its output).
 
 ltlf2dfa's own ``to_dfa`` writes into its package directory, runs MONA through a shell and returns
-``False`` on a time-out (ltlf2dfa.md), so only its parser and ``MonaProgram`` are used here. MONA runs in a
+``False`` on a time-out (docs/ltlf.md), so only its parser and ``MonaProgram`` are used here. MONA runs in a
 private temporary directory with a time-out, and its textual output (not the sympy-simplified DOT) is parsed
 into :class:`DFA`.
 

@@ -1,6 +1,6 @@
 """Product of the IMDP abstraction with the specification's DFA.
 
-Semantics (soundness.md §5, LTLf by prefix): the DFA reads the label of the state the system *enters*.
+Semantics (docs/soundness.md §5, LTLf by prefix): the DFA reads the label of the state the system *enters*.
 From product state (q, s) under action a the IMDP moves to q' with probability in [P̌(q,a,q'), P̂(q,a,q')]
 and the DFA to s' = δ(s, L(q')); the initial product state of cell q is (q, δ(s₀, L(q))).
 
@@ -8,10 +8,12 @@ Absorbing sinks, always present and always first:
 - ``accept`` (index 0): every pair whose DFA state is accepting (the run has satisfied φ for good);
 - ``reject`` (1): every pair whose DFA state cannot reach acceptance any more;
 - ``outside`` (2): the IMDP's "outside" state (leaving X fails φ whatever the DFA says);
-- ``truncated`` (3): the IMDP's "truncated" lump: a failure for p̌, a success for p̂ (soundness.md §2).
+- ``truncated`` (3): the IMDP's "truncated" lump: a failure for p̌, a success for p̂ (docs/soundness.md §2).
 Successors that fall into the same sink are merged into one entry [Σ lo, min(1, Σ hi)]. That is exact: the
 sink's members are one and the same product state, and with the other successors' masses fixed the sink's
-total mass ranges over exactly that interval (intersected with what is left to 1).
+total mass ranges over exactly that interval (intersected with what is left to 1). The two sums are rounded
+outward (:mod:`dkl2prism.imdp.rounding`), so the merged entry contains the exact one; an entry that merged
+nothing keeps its bits.
 
 Only pairs reachable from the initial pairs of the cells are built: a breadth-first search whose frontier is
 an array of pair codes q·|S| + s, expanded for all its states, rows and entries at once.
@@ -25,6 +27,7 @@ import numpy as np
 
 from dkl2prism.errors import SpecError
 from dkl2prism.imdp.model import IMDP, SINK_ACTION
+from dkl2prism.imdp.rounding import segment_sums_outward
 from dkl2prism.spec.dfa import DFA
 
 ACCEPT, REJECT, OUTSIDE, TRUNCATED = 0, 1, 2, 3
@@ -149,8 +152,9 @@ def _merge_rows(
         starts = np.flatnonzero(first)
         src_sorted = src[order]
         col_parts.append(t_sorted[starts])
-        lo_parts.append(np.minimum(np.add.reduceat(imdp.lo[src_sorted], starts), 1.0))
-        hi_parts.append(np.minimum(np.add.reduceat(imdp.hi[src_sorted], starts), 1.0))
+        lo_sum, hi_sum = segment_sums_outward(imdp.lo[src_sorted], imdp.hi[src_sorted], starts)
+        lo_parts.append(np.minimum(lo_sum, 1.0))
+        hi_parts.append(np.minimum(hi_sum, 1.0))
         merged_counts.append(np.bincount(row_sorted[starts], minlength=r1 - r0))
         r0 = r1
     row_ptr = np.concatenate([[0], np.cumsum(np.concatenate(merged_counts))]).astype(np.int64)

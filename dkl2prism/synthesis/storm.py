@@ -43,8 +43,10 @@ import numpy as np
 from dkl2prism.config import NO_GUARANTEE_ACTIONS
 from dkl2prism.errors import ConfigError, ImdpError, ToolError
 from dkl2prism.imdp.model import IMDP, SINK_ACTION
+from dkl2prism.imdp.rounding import EPS, room_below_one, segment_sums_outward
 from dkl2prism.spec.dfa import ltlf_to_dfa
 from dkl2prism.spec.product import Product, build_product
+from dkl2prism.synthesis.bellman import one_minus_up
 
 DEFAULT_PRECISION = 1e-6
 # Storm's precision for the strategy the engine starts from: on the demo product 0.21 s at 1e-3 against
@@ -53,7 +55,9 @@ DEFAULT_STORM_PRECISION = 1e-3
 ENGINES = ("certified", "storm")
 BUILD_CHUNK_ENTRIES = 1 << 20  # entries handed to Storm's matrix builder per call (bounds the Python temporaries)
 UMB_FROM_TRANSITIONS = 1_000_000  # builder "auto": Storm's binary importer from this size (≈ 10× faster)
-LUMP_EPSILON = 1e-12  # δ of the lumped edge: the mass the adversary must then send to "truncated" each step
+# δ of the edge that replaces the [0, u] entries of a foreign file (not the abstraction's LUMP_EPSILON): the
+# mass the adversary must then send to "truncated" each step
+ZERO_LOWER_LUMP_DELTA = 1e-12
 
 Progress = Callable[[str], None]
 
@@ -149,7 +153,7 @@ class SynthesisResult:
 # -- transformations ------------------------------------------------------------------------------------
 
 
-def lump_zero_lower_bounds(product: Product, epsilon: float = LUMP_EPSILON) -> tuple[Product, int]:
+def lump_zero_lower_bounds(product: Product, epsilon: float = ZERO_LOWER_LUMP_DELTA) -> tuple[Product, int]:
     """Make the product graph-preserving (no zero lower bound) soundly for p̌ and p̂; see the module
     docstring. Returns the new product and the number of rows changed. Entries [0, 0] are simply dropped."""
     lo, hi, col = product.lo, product.hi, product.col
@@ -159,10 +163,15 @@ def lump_zero_lower_bounds(product: Product, epsilon: float = LUMP_EPSILON) -> t
         return product, 0
     keep = ~zero
     kept_lo = np.bincount(entry_row[keep], weights=lo[keep], minlength=product.n_rows)
+    kept_count = np.bincount(entry_row[keep], minlength=product.n_rows)
+    zero_count = np.bincount(entry_row[zero], minlength=product.n_rows)
+    # Σ u of the zero entries rounded up (k terms: k·EPS relative, see dkl2prism.imdp.rounding)
     zero_hi = np.bincount(entry_row[zero], weights=hi[zero], minlength=product.n_rows)
-    has_zero = np.bincount(entry_row[zero], minlength=product.n_rows) > 0
-    # δ ≤ 1 − Σ kept lower keeps Σ lower ≤ 1; δ ≤ Σ u keeps the lump's interval non-empty
-    delta = np.minimum(np.minimum(epsilon, 1.0 - kept_lo), zero_hi)
+    zero_hi = np.where(zero_count > 1, np.nextafter(zero_hi * (1.0 + zero_count * EPS), np.inf), zero_hi)
+    has_zero = zero_count > 0
+    # δ ≤ 1 − Σ kept lower (exact sum, bounded from below) keeps Σ lower ≤ 1; δ ≤ Σ u keeps the lump's
+    # interval non-empty
+    delta = np.minimum(np.minimum(epsilon, room_below_one(kept_lo, kept_count)), zero_hi)
     # a lump is needed where zero entries could carry mass and the kept lower bounds leave room for δ > 0;
     # where Σ kept lower ≥ 1 every distribution puts no mass on the zero entries, so dropping them is exact
     # (up to the float rounding of that sum, ~1e-16)
@@ -183,12 +192,13 @@ def lump_zero_lower_bounds(product: Product, epsilon: float = LUMP_EPSILON) -> t
         raise ImdpError("a row has only [0, 0] entries; it admits no distribution")
     row_ptr = np.zeros(product.n_rows + 1, dtype=np.int64)
     row_ptr[1:] = np.cumsum(np.bincount(merged_row, minlength=product.n_rows))
+    merged_lo, merged_hi = segment_sums_outward(new_lo[order], new_hi[order], starts)
     out = replace(
         product,
         row_ptr=row_ptr,
         col=new_col[order][starts],
-        lo=np.minimum(1.0, np.add.reduceat(new_lo[order], starts)),
-        hi=np.minimum(1.0, np.add.reduceat(new_hi[order], starts)),
+        lo=np.minimum(1.0, merged_lo),
+        hi=np.minimum(1.0, merged_hi),
     )
     return out, int(has_zero.sum())
 
@@ -541,7 +551,7 @@ def _uncertified_bounds(model: Any, product: Product, rows: np.ndarray, result: 
     else:  # Storm's own interval DTMC of its scheduler (keeps state indices; ~50x faster than rebuilding)
         induced = model.apply_scheduler(result.get_scheduler().to_value_type(_stormpy().Interval), False)
     p_lo = np.asarray(_check(induced, 'Pmin=? [F "accept"]', "MINIMIZE", env).get_value_vector())
-    p_hi = 1.0 - np.asarray(_check(induced, 'Pmin=? [F "fail"]', "MINIMIZE", env).get_value_vector())
+    p_hi = one_minus_up(np.asarray(_check(induced, 'Pmin=? [F "fail"]', "MINIMIZE", env).get_value_vector()))
     return p_lo, p_hi
 
 
