@@ -19,7 +19,8 @@ from dkl2prism.abstraction import (
     rebuild_after_split,
     rows_of_imdp,
 )
-from dkl2prism.abstraction.builder import _make_room, _room
+from dkl2prism.abstraction.builder import _make_room
+from dkl2prism.imdp.rounding import room_below_one as _room
 from dkl2prism.bounds.transitions import TINY
 from dkl2prism.errors import ImdpError
 from dkl2prism.imdp import IMDP, SINK_ACTION

@@ -70,6 +70,7 @@ from dkl2prism.bounds.transitions import (
 )
 from dkl2prism.errors import ImdpError
 from dkl2prism.imdp import IMDP, SINK_ACTION
+from dkl2prism.imdp.rounding import room_below_one
 from dkl2prism.partition import Partition
 
 OUTSIDE = "outside"
@@ -543,13 +544,13 @@ def _rows_chunk(
     # room for δ: 1 − Σ kept lower (outside included), the sum rounded up
     lo_sum = np.bincount(rk, weights=lk, minlength=Rc) + out_lo
     need = np.where(need_lump, LUMP_EPSILON, 0.0)
-    room = _room(lo_sum, kept_cnt)
+    room = room_below_one(lo_sum, kept_cnt)
     bad = room < need
     if bad.any():
         # (a moved outside entry has out_lo 0 and is never the largest: kept lower bounds are ≥ TINY)
         lk, out_lo = _make_room(rk, lk, out_lo, kept_cnt, bad, need - room + need)
         lo_sum = np.bincount(rk, weights=lk, minlength=Rc) + out_lo
-        room = _room(lo_sum, kept_cnt)
+        room = room_below_one(lo_sum, kept_cnt)
         if np.any(room < need):
             r = int(np.argmax(room < need))
             raise ImdpError(f"internal error: row {r} of a chunk cannot fit its lower bounds (please report)")
@@ -680,12 +681,6 @@ def _candidates_gather(
         o = np.argsort(rk * N + ck, kind="stable")
         rk, ck, hk, lk = rk[o], ck[o], hk[o], lk[o]
     return rk, ck, hk, lk, dropped_sum, dropped_cnt, int(rr.size)
-
-
-def _room(lo_sum: np.ndarray, kept_cnt: np.ndarray) -> np.ndarray:
-    """A lower bound on 1 − (exact Σ of the stored lower bounds) (the float sum has error ≤ k·EPS·sum)."""
-    s_up = lo_sum * (1.0 + EPS * (kept_cnt + 4))
-    return (1.0 - s_up) * (1.0 - 2.0 * EPS)
 
 
 def _make_room(

@@ -37,7 +37,6 @@ benchmarks/results/export_speed.json) and read back by vectorised byte scans (te
 from __future__ import annotations
 
 import contextlib
-import contextvars
 import os
 import re
 import warnings
@@ -172,7 +171,6 @@ def format_boxes(start: str, sep: str, close: str, ids: np.ndarray, lower: np.nd
 # Writer
 # ---------------------------------------------------------------------------------------------------
 
-DRN_ENTRY = "\t\t%d : [" + FLOAT_FMT + ", " + FLOAT_FMT + "]\n"
 
 
 def _drn_header(imdp: IMDP) -> str:
@@ -249,10 +247,6 @@ def write_drn(imdp: IMDP, path: str | os.PathLike[str], tra_path: str | os.PathL
     return path
 
 
-# set by write_drn_and_prism: the DRN path that prism._write_tra writes in the same pass as the .tra file
-DRN_WITH_TRA: contextvars.ContextVar[Path | None] = contextvars.ContextVar("DRN_WITH_TRA", default=None)
-
-
 def write_drn_and_prism(imdp: IMDP, drn_path: str | os.PathLike[str],
                         base_path: str | os.PathLike[str]) -> tuple[Path, ...]:
     """:func:`write_drn` and :func:`dkl2prism.imdp.prism.write_prism` with one pass over the transitions:
@@ -260,11 +254,7 @@ def write_drn_and_prism(imdp: IMDP, drn_path: str | os.PathLike[str],
     Returns the paths (the DRN's first, then write_prism's)."""
     from dkl2prism.imdp import prism
 
-    token = DRN_WITH_TRA.set(Path(drn_path))
-    try:
-        return (Path(drn_path), *prism.write_prism(imdp, base_path))
-    finally:
-        DRN_WITH_TRA.reset(token)
+    return (Path(drn_path), *prism.write_prism(imdp, base_path, drn_path=drn_path))
 
 
 # ---------------------------------------------------------------------------------------------------

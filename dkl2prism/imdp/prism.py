@@ -142,15 +142,13 @@ def _special_order(imdp: IMDP) -> list[tuple[str, int]]:
     return sorted(imdp.special_states.items(), key=lambda kv: kv[1])
 
 
-def _write_tra(imdp: IMDP, path: Path) -> None:
+def _write_tra(imdp: IMDP, path: Path, drn_path: str | os.PathLike[str] | None = None) -> None:
     # the numbers are formatted by vectorised code (dkl2prism/imdp/textformat.py), byte-identical to '%.17g'
     from dkl2prism.imdp import textformat as tf
-    from dkl2prism.imdp.drn import DRN_WITH_TRA, write_drn
+    from dkl2prism.imdp.drn import write_drn
 
-    drn = DRN_WITH_TRA.get()
-    if drn is not None:  # write_drn_and_prism: the DRN file in the same pass, each number formatted once
-        DRN_WITH_TRA.set(None)
-        write_drn(imdp, drn, tra_path=path)
+    if drn_path is not None:  # the DRN file in the same pass, each number formatted once
+        write_drn(imdp, drn_path, tra_path=path)
         return
     ends = tf.tra_action_table(imdp)
     with atomic_path(path) as tmp, open(tmp, "wb") as f:
@@ -225,9 +223,11 @@ def _write_cells(path: Path, lower: np.ndarray, upper: np.ndarray,
             f.write(format_boxes("%d", ",", "", np.arange(c0, c1), lower[c0:c1], upper[c0:c1]))
 
 
-def write_prism(imdp: IMDP, base_path: str | os.PathLike[str]) -> tuple[Path, ...]:
+def write_prism(imdp: IMDP, base_path: str | os.PathLike[str],
+                drn_path: str | os.PathLike[str] | None = None) -> tuple[Path, ...]:
     """Write ``base.tra``, ``base.lab``, ``base.sta`` and, if the IMDP has boxes, ``base.cells.csv``
-    (each atomically). Returns the paths written."""
+    (each atomically). Returns the paths written. ``drn_path``: also write the DRN file there, in the same
+    pass over the transitions as the .tra file (:func:`dkl2prism.imdp.drn.write_drn_and_prism`)."""
     check_file_names(imdp)
     if sorted(imdp.special_states.values()) != list(range(imdp.n_cells, imdp.n_states)):
         raise ImdpError("PRISM export needs every state after the cells to be a named special state "
@@ -238,7 +238,7 @@ def write_prism(imdp: IMDP, base_path: str | os.PathLike[str]) -> tuple[Path, ..
     edges = None if boxes is None or grid is None else grid_indices(*boxes, *grid)
     tra, lab, sta = prism_paths(base_path)
     cells = cells_path(base_path)
-    _write_tra(imdp, tra)
+    _write_tra(imdp, tra, drn_path)
     _write_lab(imdp, lab)
     _write_sta(imdp, sta, edges)
     if boxes is not None:

@@ -34,6 +34,7 @@ def segment_sums_outward(lo: np.ndarray, hi: np.ndarray, starts: np.ndarray) -> 
 
 def room_below_one(lo_sum: np.ndarray, count: np.ndarray) -> np.ndarray:
     """A lower bound on 1 − (the exact sum of ``count`` non-negative doubles whose float sum is ``lo_sum``):
-    the sum is rounded up as above, and the subtraction and product rounded down by their own margins."""
+    the sum is rounded up as above ((count + 4)·EPS covers it and the product's own rounding), and the
+    factor 1 − 2·EPS covers the rounding of the subtraction (≤ u relative) and of that last product."""
     s_up = lo_sum * (1.0 + EPS * (count + 4))
-    return np.nextafter((1.0 - s_up) * (1.0 - 2.0 * EPS), -np.inf)
+    return (1.0 - s_up) * (1.0 - 2.0 * EPS)
