@@ -292,11 +292,7 @@ def _stop_here() -> None:
     marker = os.environ.get("DKL2PRISM_TEST_STOP_FILE")
     if marker:
         Path(marker).write_text(str(os.getpid()))
-    # Short sleeps: a signal the kernel hands to another thread (tqdm's monitor, say) does not cut a long
-    # sleep of the main thread short, and Python raises KeyboardInterrupt only between two of them.
-    deadline = time.monotonic() + float(os.environ.get("DKL2PRISM_TEST_STOP_S", "120"))
-    while time.monotonic() < deadline:
-        time.sleep(0.05)
+    time.sleep(float(os.environ.get("DKL2PRISM_TEST_STOP_S", "120")))
 
 
 def _setup_log(stream: TextIO | None) -> logging.Logger:

@@ -50,6 +50,14 @@ def run_to_end(out: Path, task: Path = TINY, **extra_env: str) -> str:
     return proc.stderr
 
 
+def _default_signals() -> None:
+    """In the child, before exec: SIGINT and SIGTERM at their defaults, as in a user's terminal. A test run
+    started in the background of a non-interactive shell inherits SIGINT *ignored*, and Python then
+    installs no KeyboardInterrupt handler, so the Ctrl-C this test sends would be lost."""
+    signal.signal(signal.SIGINT, signal.SIG_DFL)
+    signal.signal(signal.SIGTERM, signal.SIG_DFL)
+
+
 def interrupted_at(out: Path, tmp_path: Path, stage: str, sig: signal.Signals) -> tuple[int, str]:
     """Start a run, wait until ``stage`` has started (the hook's marker file), send ``sig``; (returncode, stderr)."""
     marker = tmp_path / f"stopped-at-{stage}"
@@ -57,7 +65,8 @@ def interrupted_at(out: Path, tmp_path: Path, stage: str, sig: signal.Signals) -
     with open(errfile, "w") as err:
         proc = subprocess.Popen(command(out), cwd=ROOT, stderr=err, stdout=subprocess.DEVNULL, start_new_session=True,
                                 env=env(DKL2PRISM_TEST_STOP_AT=stage, DKL2PRISM_TEST_STOP_FILE=str(marker),
-                                        PYTHONFAULTHANDLER="1"))
+                                        PYTHONFAULTHANDLER="1"),
+                                preexec_fn=_default_signals)
         try:
             deadline = time.monotonic() + 240
             while not marker.exists():
@@ -172,7 +181,7 @@ def test_sigint_during_training_resumes_to_the_same_result(baseline: Path, tmp_p
     errfile = tmp_path / "stderr.txt"
     with open(errfile, "w") as err:
         proc = subprocess.Popen(command(out), cwd=ROOT, stderr=err, stdout=subprocess.DEVNULL, env=env(),
-                                start_new_session=True)
+                                start_new_session=True, preexec_fn=_default_signals)
         try:
             deadline = time.monotonic() + 240
             while "[learn] training" not in errfile.read_text():
