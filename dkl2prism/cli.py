@@ -38,6 +38,9 @@ def build_parser() -> argparse.ArgumentParser:
         ),
         epilog="Example: dkl2prism run specs/sys2d_phi2.toml --out runs/sys2d",
     )
+    from dkl2prism import __version__
+
+    p.add_argument("--version", action="version", version=f"dkl2prism {__version__}")
     p.add_argument("--quiet", action="store_true", help="print only warnings, errors and the final table")
     p.add_argument("--verbose", action="store_true", help="print details of every stage")
     p.add_argument("--log", metavar="FILE", help="also write a log (with tracebacks of internal errors) to FILE")

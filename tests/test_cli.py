@@ -584,3 +584,12 @@ def test_main_restores_warning_state(capsys: pytest.CaptureFixture[str], tmp_pat
 
 def test_cli_module_exit_codes() -> None:
     assert (cli.EXIT_BAD_INPUT, cli.EXIT_INTERNAL, cli.EXIT_INTERRUPTED) == (2, 1, 130)
+
+
+def test_version(capsys: pytest.CaptureFixture[str]) -> None:
+    import dkl2prism
+
+    with pytest.raises(SystemExit) as exc:
+        main(["--version"])
+    assert exc.value.code == 0
+    assert capsys.readouterr().out.strip() == f"dkl2prism {dkl2prism.__version__}"
