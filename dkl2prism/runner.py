@@ -95,10 +95,19 @@ def _code_digest(*parts: str) -> str:
 
 
 def run_task(task: Task, out: str | Path, rep: Reporter | None = None, plots: bool = True) -> Run:
-    """Run the task in ``out`` (created or resumed) and return the finished run."""
+    """Run the task in ``out`` (created or resumed) and return the finished run. The run holds the directory's
+    lock from start to end: a second run, or an export into it, stops at once with RunDirError."""
+    from dkl2prism.io.rundir import unlock_run_dir
+
+    try:
+        return _run_in(task, Path(out), rep, plots)
+    finally:
+        unlock_run_dir(Path(out))
+
+
+def _run_in(task: Task, out: Path, rep: Reporter | None, plots: bool) -> Run:
     from dkl2prism.io.rundir import RunDir
 
-    out = Path(out)
     rep = rep or Reporter()
     t_start = time.perf_counter()
     from dkl2prism.tuning import keep_freed_memory_for_reuse
@@ -474,7 +483,7 @@ def export_run(run_dir: Path, fmt: str, to: Path | None, pad_choices: bool = Fal
     from dkl2prism.export import export_product, load_bundle
     from dkl2prism.imdp.drn import read_drn, write_drn
     from dkl2prism.imdp.prism import write_prism
-    from dkl2prism.io.rundir import RunDir
+    from dkl2prism.io.rundir import RunDir, lock_run_dir, unlock_run_dir
 
     if fmt not in ("drn", "prism", "all", "imdp"):
         raise Dkl2PrismError(f"unknown export format {fmt!r}; choose drn, prism, all or imdp")
@@ -482,23 +491,30 @@ def export_run(run_dir: Path, fmt: str, to: Path | None, pad_choices: bool = Fal
     src = run_dir / "imdp.drn"
     if not src.is_file():
         raise RunDirError(f"{run_dir} has no imdp.drn; re-run the task")
-    imdp = read_drn(src)
-    # the product is built and checked first: a missing or mismatching controller fails before any file is written
-    bundle = load_bundle(run_dir) if fmt != "imdp" else None
     dest = to or run_dir
-    dest.mkdir(parents=True, exist_ok=True)
-    written = []
-    if fmt in ("drn", "all", "imdp"):
-        if dest.resolve() != run_dir.resolve():
-            write_drn(imdp, dest / "imdp.drn")
-        written.append(dest / "imdp.drn")
-    if fmt in ("prism", "all", "imdp"):
-        write_prism(imdp, dest / "imdp")
-        written += [dest / "imdp.tra", dest / "imdp.sta", dest / "imdp.lab"]
-    if bundle is not None:
-        written += export_product(bundle, dest, drn=fmt in ("drn", "all"), prism=fmt in ("prism", "all"),
-                                  pad_choices=pad_choices)
-    return written
+    into_run = dest.resolve() == run_dir.resolve()
+    if into_run:  # writing into the run directory: not while a run writes it
+        lock_run_dir(run_dir)
+    try:
+        imdp = read_drn(src)
+        # the product is built and checked first: a missing or mismatching controller fails before any file
+        # is written
+        bundle = load_bundle(run_dir) if fmt != "imdp" else None
+        dest.mkdir(parents=True, exist_ok=True)
+        written = []
+        if fmt in ("drn", "all", "imdp"):
+            if not into_run:
+                write_drn(imdp, dest / "imdp.drn")
+            written.append(dest / "imdp.drn")
+        if fmt in ("prism", "all", "imdp"):
+            written += list(write_prism(imdp, dest / "imdp"))
+        if bundle is not None:
+            written += export_product(bundle, dest, drn=fmt in ("drn", "all"), prism=fmt in ("prism", "all"),
+                                      pad_choices=pad_choices)
+        return written
+    finally:
+        if into_run:
+            unlock_run_dir(run_dir)
 
 
 def check_file(path: Path, formula: str | None, precision: float, json_out: Path | None) -> str:

@@ -21,6 +21,7 @@ from dkl2prism.export import load_bundle
 from dkl2prism.export.check import one_minus_down
 from dkl2prism.export.strategy import read_strategy_csv
 from dkl2prism.imdp.drn import read_drn
+from dkl2prism.io.rundir import LOCK
 from dkl2prism.strategy import StrategyTables
 
 TINY = Path(__file__).resolve().parent / "fixtures" / "tiny.toml"
@@ -38,7 +39,9 @@ def cli(capsys: pytest.CaptureFixture[str], *argv: object) -> tuple[int, str, st
 
 
 def files_under(path: Path) -> dict[str, int]:
-    return {p.relative_to(path).as_posix(): p.stat().st_mtime_ns for p in sorted(path.rglob("*")) if p.is_file()}
+    """Every file's modification time, the run directory's lock file aside (a writer takes the lock)."""
+    return {p.relative_to(path).as_posix(): p.stat().st_mtime_ns for p in sorted(path.rglob("*"))
+            if p.is_file() and p.name != LOCK}
 
 
 @pytest.fixture(scope="module")

@@ -463,3 +463,16 @@ def test_the_learn_key_covers_the_system_file_and_a_pretrained_model(tmp_path):
     victim = next(f for f in sorted(pre.rglob("*")) if f.is_file())
     victim.write_bytes(victim.read_bytes() + b" ")
     assert _learn_key(load_task(spec)) != key1
+
+
+def test_a_damaged_stage_file_is_recomputed_to_the_same_result(baseline: Path, tmp_path: Path) -> None:
+    """Issue 17: a truncated stage file in a finished run is recomputed with one warning line (no exit 2, no
+    ResourceWarning), and the run ends with the same IMDP bytes."""
+    out = tmp_path / "run"
+    shutil.copytree(baseline, out)
+    victim = sorted((out / "stages" / "posterior").glob("*.npz"))[0]
+    victim.write_bytes(victim.read_bytes()[:100])
+    err = run_to_end(out, PYTHONHASHSEED="1", PYTHONWARNINGS="always::ResourceWarning")
+    assert err.count("recomputing the stage") == 1, err
+    assert "ResourceWarning" not in err
+    assert (out / "imdp.drn").read_bytes() == (baseline / "imdp.drn").read_bytes()

@@ -281,3 +281,62 @@ def test_load_summary_without_summary(tmp_path: Path) -> None:
     run.finish()
     with pytest.raises(RunDirError, match="has no summary.json"):
         load_summary(tmp_path / "run")
+
+
+# ---------------------------------------------------------------------------------------------------
+# the lock and the self-healing stage cache (issue 17)
+# ---------------------------------------------------------------------------------------------------
+
+
+def test_a_second_writer_is_refused_at_once_and_a_dead_holder_leaves_no_lock(tmp_path: Path) -> None:
+    import subprocess
+    import sys
+    import time
+
+    from dkl2prism.io.rundir import unlock_run_dir
+
+    path = tmp_path / "run"
+    finished_run(path)
+    unlock_run_dir(path)  # this process is done writing
+    holder = subprocess.Popen(
+        [sys.executable, "-c", "import sys, time; from pathlib import Path; from dkl2prism.io.rundir import "
+         "lock_run_dir; lock_run_dir(Path(sys.argv[1])); print('locked', flush=True); time.sleep(60)", str(path)],
+        stdout=subprocess.PIPE, text=True)
+    try:
+        assert holder.stdout is not None and holder.stdout.readline().strip() == "locked"
+        t0 = time.monotonic()
+        with pytest.raises(RunDirError, match=rf"is in use by process {holder.pid}; wait for it or choose another"):
+            RunDir.create(path, CONFIG)
+        assert time.monotonic() - t0 < 1.0  # at once, no waiting
+        assert RunDir.open(path).is_complete  # readers take no lock, and the refused writer changed nothing
+    finally:
+        holder.kill()
+        holder.wait()
+    RunDir.create(path, CONFIG)  # the kernel released the killed holder's lock
+    unlock_run_dir(path)
+
+
+@pytest.mark.parametrize("damage", ["truncated", "empty", "other arrays", "not a zip"])
+def test_a_damaged_stage_file_is_recomputed_with_one_warning(tmp_path: Path, damage: str) -> None:
+    run = RunDir.create(tmp_path / "run", CONFIG)
+    key = stage_key("bounds", 1)
+    run.save_stage("bounds", key, {"a": np.arange(1000.0)}, {"m": 1})
+    npz = tmp_path / "run" / "stages" / "bounds" / f"{key}.npz"
+    data = npz.read_bytes()
+    if damage == "truncated":
+        npz.write_bytes(data[: len(data) // 2])
+    elif damage == "empty":
+        npz.write_bytes(b"")
+    elif damage == "other arrays":
+        with open(npz, "wb") as f:
+            np.savez(f, b=np.zeros(2))
+    else:
+        npz.write_bytes(b"not a zip")
+    with pytest.warns(UserWarning, match=rf"{key}\.npz are corrupted .*: recomputing the stage") as record:
+        assert not run.has_stage("bounds", key)
+    assert len(record) == 1
+    assert not npz.exists() and not npz.with_suffix(".json").exists()
+    run.save_stage("bounds", key, {"a": np.arange(1000.0)}, {"m": 1})
+    assert run.has_stage("bounds", key)
+    arrays, meta = run.load_stage("bounds", key)
+    assert np.array_equal(arrays["a"], np.arange(1000.0)) and meta == {"m": 1}

@@ -26,6 +26,7 @@ from __future__ import annotations
 
 import dataclasses
 import datetime as _dt
+import fcntl
 import hashlib
 import importlib.metadata
 import json
@@ -33,6 +34,7 @@ import os
 import platform
 import re
 import sys
+import warnings
 import zipfile
 from collections.abc import Mapping, Sequence
 from pathlib import Path
@@ -51,7 +53,8 @@ ENVIRONMENT = "environment.json"
 STAGES = "stages"
 # What marks a (possibly incomplete) run directory: create() makes stages/ before anything else. A
 # task.toml alone does not count, so that a user's folder holding one is never taken for a run.
-RUN_MARKERS = (STAGES, ENVIRONMENT, MANIFEST)
+LOCK = ".dkl2prism.lock"  # held (flock) by the process that writes the run; holds its PID
+RUN_MARKERS = (STAGES, ENVIRONMENT, MANIFEST, LOCK)
 STAGE_NAME_RE = re.compile(r"[A-Za-z0-9][A-Za-z0-9_-]*\Z")
 ENV_PACKAGES = ("dkl2prism", "numpy", "scipy", "torch", "gpytorch", "stormpy", "ltlf2dfa", "matplotlib", "tqdm")
 
@@ -62,6 +65,44 @@ def package_version() -> str:
         return importlib.metadata.version("dkl2prism")
     except importlib.metadata.PackageNotFoundError:
         return "unknown"
+
+
+# ---------------------------------------------------------------------------------------------------
+# The lock of a run directory
+# ---------------------------------------------------------------------------------------------------
+
+_HELD: dict[Path, int] = {}  # run directories this process holds: the lock file's descriptor
+
+
+def lock_run_dir(root: Path) -> None:
+    """Take the lock of run directory ``root`` (created if missing) for writing, or raise RunDirError at once.
+
+    An OS-level lock (flock) on ``root/.dkl2prism.lock``: the kernel releases it when the process ends, however
+    it ends, so a killed run never leaves a stale lock. The file holds the PID of the holder, for the message.
+    Taking a lock this process already holds is a no-op. Readers (``check``, ``load_run``) take no lock."""
+    key = root.resolve()
+    if key in _HELD:
+        return
+    try:
+        fd = os.open(root / LOCK, os.O_RDWR | os.O_CREAT, 0o644)
+    except OSError as err:
+        raise RunDirError(f"cannot write to run directory {root}: {err.strerror}") from None
+    try:
+        fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except OSError:
+        holder = os.read(fd, 64).decode(errors="replace").strip() or "?"
+        os.close(fd)
+        raise RunDirError(f"{root} is in use by process {holder}; wait for it or choose another --out") from None
+    os.ftruncate(fd, 0)
+    os.write(fd, str(os.getpid()).encode())
+    _HELD[key] = fd
+
+
+def unlock_run_dir(root: Path) -> None:
+    """Release the lock taken by :func:`lock_run_dir` (nothing if this process does not hold it)."""
+    fd = _HELD.pop(root.resolve(), None)
+    if fd is not None:
+        os.close(fd)  # closing the descriptor releases the flock
 
 
 # ---------------------------------------------------------------------------------------------------
@@ -163,6 +204,7 @@ class RunDir:
         self.meta = meta
         self._stages: dict[str, dict[str, Any]] = {}
         self._files: dict[str, None] = {}
+        self._loaded: dict[tuple[str, str], tuple[dict[str, np.ndarray], dict[str, Any]]] = {}
         if manifest is not None:
             for entry in manifest.get("stages", []):
                 self._stages[entry["name"]] = dict(entry)
@@ -183,6 +225,11 @@ class RunDir:
         if root.is_dir() and any(root.iterdir()) and not cls._looks_like_run(root):
             raise RunDirError(f"{root} is not empty and is not a dkl2prism run directory; choose an empty or new "
                               "output directory")
+        try:
+            root.mkdir(parents=True, exist_ok=True)
+        except OSError as err:
+            raise RunDirError(f"cannot create run directory {root}: {err.strerror}") from None
+        lock_run_dir(root)  # before anything is changed: a second writer stops here
         if (root / MANIFEST).exists():
             cls._check_manifest(root, _read_json(root / MANIFEST, "run manifest"))  # never resume a foreign format
             (root / MANIFEST).unlink()  # from now on the directory is an incomplete run until finish()
@@ -275,12 +322,25 @@ class RunDir:
         return d / f"{key}.npz", d / f"{key}.json"
 
     def has_stage(self, name: str, key: str) -> bool:
-        """True if stage ``name`` was saved with exactly this ``key`` (both of its files complete)."""
+        """True if stage ``name`` was saved with exactly this ``key`` and its files load.
+
+        Self-healing: a stage whose files exist but do not load (truncated, empty, wrong content, another
+        key) is not an error the user must fix by hand: its files are removed with one warning, and the
+        stage counts as not cached, so the run recomputes it. What was loaded is kept for the
+        :meth:`load_stage` that follows, so the files are read once."""
         npz, js = self._stage_paths(name, key)
-        cached = npz.is_file() and js.is_file()
-        if cached:  # the run uses this cached result: the manifest lists it
-            self._stages[name] = {"name": name, "key": key, "files": [self._rel(npz), self._rel(js)]}
-        return cached
+        if not (npz.is_file() and js.is_file()):
+            return False
+        try:
+            self._loaded[(name, key)] = self._read_stage(name, key)
+        except RunDirError as err:
+            warnings.warn(f"{err.args[0].split('; ')[0]}: recomputing the stage", stacklevel=2)
+            npz.unlink(missing_ok=True)
+            js.unlink(missing_ok=True)
+            return False
+        # the run uses this cached result: the manifest lists it
+        self._stages[name] = {"name": name, "key": key, "files": [self._rel(npz), self._rel(js)]}
+        return True
 
     def _rel(self, path: Path) -> str:
         return path.relative_to(self.path).as_posix()
@@ -301,20 +361,33 @@ class RunDir:
         self._stages[name] = {k: record[k] for k in ("name", "key", "files")}
 
     def load_stage(self, name: str, key: str) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
-        """The arrays and metadata saved by :meth:`save_stage` under ``key``."""
+        """The arrays and metadata saved by :meth:`save_stage` under ``key`` (RunDirError naming the file if
+        they do not load; :meth:`has_stage` first recomputes such a stage instead)."""
         npz, js = self._stage_paths(name, key)
-        if not self.has_stage(name, key):
-            raise RunDirError(f"stage {name!r} with key {key[:12]}… is not cached in {self.path}")
+        loaded = self._loaded.pop((name, key), None)
+        if loaded is None:
+            if not (npz.is_file() and js.is_file()):
+                raise RunDirError(f"stage {name!r} with key {key[:12]}… is not cached in {self.path}")
+            loaded = self._read_stage(name, key)
+        self._stages[name] = {"name": name, "key": key, "files": [self._rel(npz), self._rel(js)]}
+        return loaded
+
+    def _read_stage(self, name: str, key: str) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
+        npz, js = self._stage_paths(name, key)
         record = _read_json(js, f"stage {name!r} metadata")
         if record.get("stage", {}).get("key") != key or not isinstance(record.get("meta"), dict):
             raise RunDirError(f"stage metadata {js} is corrupted (wrong key); delete it to recompute the stage")
         try:
-            with np.load(npz, allow_pickle=False) as z:
+            # our own file object, closed on every path (np.load leaves a path's file open when it fails)
+            with open(npz, "rb") as f, np.load(f, allow_pickle=False) as z:
                 arrays = {k: z[k] for k in z.files}
         except (OSError, ValueError, zipfile.BadZipFile, EOFError) as err:
             raise RunDirError(f"stage arrays {npz} are corrupted ({err}); delete the file to recompute the stage") \
                 from None
-        self._stages[name] = {"name": name, "key": key, "files": record["stage"].get("files", [])}
+        expected = record.get("stage", {}).get("arrays")
+        if isinstance(expected, list) and sorted(arrays) != sorted(expected):
+            raise RunDirError(f"stage arrays {npz} are corrupted (arrays {sorted(arrays)}, the metadata lists "
+                              f"{sorted(expected)}); delete the file to recompute the stage")
         return arrays, record["meta"]
 
     # -- environment, summary, manifest ---------------------------------------------------------
