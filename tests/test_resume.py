@@ -476,3 +476,58 @@ def test_a_damaged_stage_file_is_recomputed_to_the_same_result(baseline: Path, t
     assert err.count("recomputing the stage") == 1, err
     assert "ResourceWarning" not in err
     assert (out / "imdp.drn").read_bytes() == (baseline / "imdp.drn").read_bytes()
+
+
+CREEPING_STORM = r"""
+import os, sys, time
+import numpy as np
+from dkl2prism.synthesis import storm as st
+from dkl2prism.synthesis.worker import interruptible
+
+# a line of n states, each a self-loop [0.9999, 0.99999], a step on [1e-5, 1e-4] and an exit to "fail"
+# (state 1) on [1e-6, 1e-5]; the last steps into "accept" (state 0). No state's value is 0 or 1, so Storm
+# must iterate, and robust value iteration to 1e-12 creeps for minutes
+n = 2000
+row_group = np.arange(n + 3, dtype=np.int64)
+cols, lo, hi = [[0], [1]], [[1.0], [1.0]], [[1.0], [1.0]]
+for s in range(2, n + 2):
+    nxt = s + 1 if s < n + 1 else 0
+    pair = sorted([(s, 0.9999, 0.99999), (nxt, 1e-5, 1e-4), (1, 1e-6, 1e-5)])
+    cols.append([c for c, _, _ in pair]); lo.append([a for _, a, _ in pair]); hi.append([b for _, _, b in pair])
+row_ptr = np.concatenate([[0], np.cumsum([len(c) for c in cols])]).astype(np.int64)
+flat = lambda x: np.array([v for r in x for v in r])
+model = st.build_storm_model(row_group, row_ptr, flat(cols).astype(np.int64), flat(lo), flat(hi),
+                             {"accept": np.array([0]), "init": np.arange(2, n + 2)}, "memory")
+t0 = time.time()
+print("started", flush=True)
+try:
+    st._check(model, 'Pmax=? [F "accept"]', "ROBUST", st._environment(1e-12))
+    print(f"finished in {time.time() - t0:.1f} s", flush=True)
+except KeyboardInterrupt:
+    print("interrupted", flush=True)
+    sys.stdout.flush()
+    os._exit(130)
+"""
+
+
+def test_ctrl_c_ends_a_long_storm_query_within_two_seconds(tmp_path: Path) -> None:
+    """Issue 17: Storm's value iteration runs in a worker thread (synthesis/worker.py), so SIGINT is handled
+    at once instead of when Storm returns (minutes on this model)."""
+    script = tmp_path / "creep.py"
+    script.write_text(CREEPING_STORM)
+    proc = subprocess.Popen([sys.executable, str(script)], cwd=ROOT, stdout=subprocess.PIPE, text=True,
+                            env=env(), start_new_session=True, preexec_fn=_default_signals)
+    try:
+        assert proc.stdout is not None and proc.stdout.readline().strip() == "started"
+        time.sleep(1.0)  # well inside the value iteration
+        assert proc.poll() is None
+        t0 = time.monotonic()
+        os.killpg(proc.pid, signal.SIGINT)
+        rc = proc.wait(timeout=30)
+        elapsed = time.monotonic() - t0
+        assert rc == 130 and proc.stdout.read().strip() == "interrupted"
+        assert elapsed < 2.0, f"SIGINT took {elapsed:.1f} s to end the Storm query"
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()

@@ -47,6 +47,7 @@ from dkl2prism.imdp.rounding import EPS, room_below_one, segment_sums_outward
 from dkl2prism.spec.dfa import ltlf_to_dfa
 from dkl2prism.spec.product import Product, build_product
 from dkl2prism.synthesis.bellman import one_minus_up
+from dkl2prism.synthesis.worker import interruptible
 
 DEFAULT_PRECISION = 1e-6
 # Storm's precision for the strategy the engine starts from: on the demo product 0.21 s at 1e-3 against
@@ -388,8 +389,9 @@ def _environment(precision: float) -> Any:
 def _check(model: Any, prop: str, mode: str, env: Any, scheduler: bool = False) -> Any:
     stormpy = _stormpy()
     formula = stormpy.parse_properties(prop)[0]
-    try:
-        return stormpy.model_checking(
+    try:  # in a worker thread, so that Ctrl-C ends a long value iteration at once (worker.py)
+        return interruptible(
+            stormpy.model_checking,
             model,
             formula,
             environment=env,
@@ -605,8 +607,8 @@ def synthesize(
     labels = _labels(product)
     say(f"building Storm model: {product.n_states} states, {product.n_rows} choices, "
         f"{product.n_transitions} transitions")
-    model = build_storm_model(
-        product.row_group, product.row_ptr, product.col, product.lo, product.hi, labels, builder
+    model = interruptible(  # seconds of C++ parsing on large products: interruptible like the checks
+        build_storm_model, product.row_group, product.row_ptr, product.col, product.lo, product.hi, labels, builder
     )
     t1 = time.perf_counter()
     say(f"Storm: robust Pmax [F accept] with scheduler (precision {storm_precision:g})")
