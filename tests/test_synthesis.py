@@ -15,7 +15,7 @@ from dkl2prism.spec import build_product, ltlf_to_dfa
 from dkl2prism.spec.product import Product
 from dkl2prism.synthesis import check_imdp, evaluate_strategy, lump_zero_lower_bounds, synthesize
 from dkl2prism.synthesis.reference import reachability, resolve_rows
-from dkl2prism.synthesis.storm import _strategy_rows, build_storm_model, check_reachability
+from dkl2prism.synthesis.storm import strategy_rows, build_storm_model, check_reachability
 
 needs_mona = pytest.mark.skipif(shutil.which("mona") is None, reason="mona is not installed")
 
@@ -179,7 +179,7 @@ def test_line_world_values_by_hand():
 def _reference_bounds(product, strategy):
     """Reference p̌ (nature min, P(F accept)) and p̂ (nature max, P(F accept or truncated)) of a strategy on
     the product as given (zero lower bounds allowed), plus 1 − min P(F fail)."""
-    rows = _strategy_rows(product, strategy)
+    rows = strategy_rows(product, strategy)
     p_lo = reachability(product, [product.accept], nature="min", strategy_rows=rows).values
     p_hi = reachability(product, [product.accept, product.truncated], nature="max", strategy_rows=rows).values
     no_fail = 1 - reachability(product, product.fail_states, nature="min", strategy_rows=rows).values

@@ -121,7 +121,7 @@ def test_synthesis_certified_and_storm_engines_are_both_sound(seed):
     """Both engines (Storm's strategy improved, Storm's strategy kept): p̌ and p̂ on the right side of a
     converged reference, p* above the optimum; the improved strategy is at least as good and near-optimal."""
     from dkl2prism.spec import build_product, ltlf_to_dfa
-    from dkl2prism.synthesis.storm import _strategy_rows, synthesize
+    from dkl2prism.synthesis.storm import strategy_rows, synthesize
 
     rng = np.random.default_rng(seed)
     n_cells, n_actions = 120, 3
@@ -156,9 +156,9 @@ def test_synthesis_certified_and_storm_engines_are_both_sound(seed):
     by_storm = synthesize(product, precision=1e-8, engine="storm")
     optimum = reachability(product, [product.accept], tol=1e-14).values
     for result in (certified, by_storm):
-        strategy_rows = _strategy_rows(product, result.strategy)
-        ref_lo = reachability(product, [product.accept], nature="min", strategy_rows=strategy_rows, tol=1e-14).values
-        ref_fail = reachability(product, product.fail_states, nature="min", strategy_rows=strategy_rows,
+        rows = strategy_rows(product, result.strategy)
+        ref_lo = reachability(product, [product.accept], nature="min", strategy_rows=rows, tol=1e-14).values
+        ref_fail = reachability(product, product.fail_states, nature="min", strategy_rows=rows,
                                 tol=1e-14).values
         assert result.certified
         assert np.all(result.p_lo <= ref_lo + 1e-9)

@@ -21,7 +21,7 @@ from pathlib import Path
 
 import numpy as np
 
-from dkl2prism.errors import Dkl2PrismError, RunDirError
+from dkl2prism.errors import Dkl2PrismError, ImdpError, RunDirError
 from dkl2prism.imdp.model import SINK_ACTION
 from dkl2prism.spec.product import ACCEPT, N_SINKS, OUTSIDE, REJECT, TRUNCATED, Product
 
@@ -64,21 +64,15 @@ def formula_of_task(path: Path) -> str:
 
 
 def strategy_rows(product: Product, action: np.ndarray) -> np.ndarray:
-    """The row of each state whose action is ``action[s]`` (the first row where ``action[s]`` is SINK_ACTION);
-    RunDirError naming the first state without such a row."""
-    row_state = product.row_state
-    hit = np.flatnonzero(product.row_action == action[row_state])
-    rows = product.row_group[:-1].copy()
-    rows[row_state[hit]] = hit  # the actions of one state's rows are distinct: at most one hit per state
-    found = np.zeros(product.n_states, dtype=bool)
-    found[row_state[hit]] = True
-    bad = ~found & (action != SINK_ACTION)
-    if bad.any():
-        s = int(np.argmax(bad))
-        raise RunDirError(f"the strategy's action {int(action[s])} at product state {s} is not one of that state's "
-                          "choices: the strategy and the model are from different runs; re-run the task (or export "
-                          "it again)")
-    return rows
+    """The row of each state whose action is ``action[s]`` (synthesis's own mapping,
+    :func:`dkl2prism.synthesis.storm.strategy_rows`); RunDirError naming the first state without such a row."""
+    from dkl2prism.synthesis.storm import strategy_rows as rows_of
+
+    try:
+        return rows_of(product, action)
+    except ImdpError as e:
+        raise RunDirError(f"{e}: the strategy and the model are from different runs; re-run the task (or export "
+                          "it again)") from None
 
 
 def load_bundle(run_dir: Path) -> ProductBundle:

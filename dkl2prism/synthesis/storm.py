@@ -481,8 +481,9 @@ def lowest_rows_where_hopeless(product: Product, rows: np.ndarray, hopeless: np.
     return np.where(hopeless, lowest, np.asarray(rows, dtype=np.int64))
 
 
-def _strategy_rows(product: Product, strategy: np.ndarray) -> np.ndarray:
-    """Row of each state for a per-state action (−1: the state's first row, e.g. a sink's self-loop)."""
+def strategy_rows(product: Product, strategy: np.ndarray) -> np.ndarray:
+    """Row of each state for a per-state action (−1: the state's first row, e.g. a sink's self-loop);
+    ImdpError naming the first state that has no row for its action."""
     strategy = np.asarray(strategy, dtype=np.int64)
     if strategy.shape != (product.n_states,):
         raise ImdpError(f"a strategy needs one action per product state ({product.n_states}), got {strategy.shape}")
@@ -521,7 +522,7 @@ def evaluate_strategy(
 
     _check_precision(precision)
     product, _ = lump_zero_lower_bounds(product)
-    rows = _strategy_rows(product, strategy)
+    rows = strategy_rows(product, strategy)
     full = Rows.of(product)
     chain = induced_rows(full, rows)
     target, fail, _ = _targets(product)
