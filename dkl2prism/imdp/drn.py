@@ -172,7 +172,6 @@ def format_boxes(start: str, sep: str, close: str, ids: np.ndarray, lower: np.nd
 # ---------------------------------------------------------------------------------------------------
 
 
-
 def _drn_header(imdp: IMDP) -> str:
     lines = [
         "// Interval MDP written by dkl2prism (Storm DRN, value type double-interval).",
