@@ -37,11 +37,12 @@ ROOT = Path(__file__).resolve().parents[1]
 # name: (run directory, task file, round: index into the run's IMDPs sorted by size)
 CASES = {
     "demo": ("runs/demo", "specs/sys2d_phi2.toml", 0),
-    "sys2d-refined": ("runs/sys2d_ref", "specs/sys2d_phi2.toml", -1),
+    "sys2d-refined": ("runs/ref2", "specs/sys2d_phi2.toml", -1),
     "dubins-0": ("runs/dubins9200", "specs/dubins_phi1.toml", 0),
     "dubins-2": ("runs/dubins9200", "specs/dubins_phi1.toml", -1),
     "sys5d-0": ("runs/sys5d", "specs/sys5d_phi1.toml", 0),
     "sys5d-1": ("runs/sys5d", "specs/sys5d_phi1.toml", 1),
+    "sys5d-2": ("runs/sys5d", "specs/sys5d_phi1.toml", 2),
 }
 THRESHOLD = 0.95
 OLD_CERTIFY_MAX_STATES, OLD_CERTIFY_MAX_TRANSITIONS = 20_000, 2_000_000  # the old engine's certified path

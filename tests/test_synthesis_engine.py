@@ -4,6 +4,7 @@ independent exact solver (fractions, every strategy and every vertex of nature's
 
 from __future__ import annotations
 
+import dataclasses
 import itertools
 import shutil
 from fractions import Fraction
@@ -14,7 +15,7 @@ import pytest
 from dkl2prism.errors import ImdpError
 from dkl2prism.imdp.model import SINK_ACTION
 from dkl2prism.spec.product import N_SINKS, Product
-from dkl2prism.synthesis import synthesize
+from dkl2prism.synthesis import evaluate_strategy, synthesize
 from dkl2prism.synthesis.bellman import Rows, greedy, min_lower, min_upper, one_minus_up
 from dkl2prism.synthesis.certified import (
     certify_lower,
@@ -314,3 +315,41 @@ def test_evaluation_and_certificate_on_a_fixed_strategy_with_ties():
     assert ev.values[5] == pytest.approx(0.5) and ev.values[6] == pytest.approx(0.5)
     cert = certify_lower(chain, product.n_states, np.array([0]), ev)
     assert cert.repaired == 0 and cert.values[4] == pytest.approx(0.1 + 0.9 * 0.5, abs=1e-9)
+
+
+def slow_chain() -> Product:
+    """One state that leaves itself with probability ~3e-8 per step (expected ~3e7 steps): to accept
+    with [1e-8, 2e-8], to reject with [1e-8, 2e-8], the rest stays. Nature's worst case sends 1e-8 to
+    accept and 2e-8 to reject, so min P(F accept) = a / (a + r) with a, r the float bounds (≈ 1/3)."""
+    return product_from_rows([[{0: (1e-8, 2e-8), 1: (1e-8, 2e-8), 4: (1.0 - 4e-8, 1.0 - 2e-8)}]])
+
+
+def test_a_slowly_absorbed_state_is_certified_tightly():
+    """The certificate gives up η·w at a state with w expected steps: η must sit at the rounding level of
+    the check (not a fixed 1e-13) and the estimate must be solved to it, or 3e7 steps cost ~1e-5."""
+    product = slow_chain()
+    exact = Fraction(1e-8) / (Fraction(1e-8) + Fraction(2e-8))
+    result = synthesize(product)
+    lo = Fraction(float(result.p_lo[4]))
+    assert lo <= exact and exact - lo < Fraction(1, 10**6)
+    assert Fraction(float(result.p_star[4])) >= exact
+    p_lo, _ = evaluate_strategy(product, result.strategy)  # from scratch, no warm start: the same bound
+    assert p_lo[4] == pytest.approx(float(result.p_lo[4]), abs=1e-9)
+
+
+def test_the_lower_repair_accounts_for_self_loops():
+    """A value 1e-6 too high at a state with a 0.9 self-loop: lowering it to its one-step value gains only
+    10 % per round (the old repair ran out of rounds and set it to 0); dividing the deficit by 1 − 0.9
+    repairs it in one round, to just below the exact value 1/2."""
+    product = product_from_rows([[{0: (0.05, 0.05), 1: (0.05, 0.05), 4: (0.9, 0.9)}]])
+    full = Rows.of(product)
+    n = product.n_states
+    chain = induced_rows(full, product.row_group[:-1])
+    ev, _ = evaluate(chain, n, np.array([0]))
+    assert ev.values[4] == pytest.approx(0.5, abs=1e-12)
+    wrong = ev.values.copy()
+    wrong[4] = 0.5 + 1e-6
+    cert = certify_lower(chain, n, np.array([0]), dataclasses.replace(ev, values=wrong))
+    assert cert.repaired == 1 and cert.reset == 0 and cert.rounds <= 3
+    assert 0.5 - 1e-9 < cert.values[4] <= 0.5
+    assert check_lower_certificate(chain, n, np.array([0]), cert.values)

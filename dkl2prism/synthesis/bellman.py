@@ -207,6 +207,18 @@ def greedy(rows: Rows, values: np.ndarray, maximise: bool = False) -> Greedy:
 def min_lower(rows: Rows, values: np.ndarray, lam: np.ndarray) -> np.ndarray:
     """(R,) a lower bound, sound in floating point, of min_{p ∈ P_r} p·v for every row (dual bound with
     the given λ per row; values and λ in [0, 1]; module docstring)."""
+    g, allowance = _dual_bound(rows, values, lam)
+    return np.nextafter(g - allowance, -np.inf)
+
+
+def lower_allowance(rows: Rows, values: np.ndarray, lam: np.ndarray) -> np.ndarray:
+    """(R,) the rounding allowance :func:`min_lower` subtracts at these values (how far below the dual bound
+    it reports: what a certificate's margin must exceed)."""
+    return _dual_bound(rows, values, lam)[1]
+
+
+def _dual_bound(rows: Rows, values: np.ndarray, lam: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """fl(g_r(λ)) and a bound of its rounding error, per row."""
     d = values[rows.col] - lam[rows.entry_row]
     terms = np.where(d >= 0.0, rows.lo * d, rows.hi * d)
     g = lam + np.bincount(rows.entry_row, weights=terms, minlength=rows.n_rows)
@@ -214,8 +226,7 @@ def min_lower(rows: Rows, values: np.ndarray, lam: np.ndarray) -> np.ndarray:
     # the sum of L + 1 terms γ_L of the sum of their magnitudes; relative to the actual sizes, so rows of
     # tiny values get tiny allowances
     magnitude = np.abs(lam) + np.bincount(rows.entry_row, weights=np.abs(terms), minlength=rows.n_rows)
-    allowance = gamma(rows.length + 4) * magnitude * (1.0 + 4 * UNIT_ROUNDOFF)
-    return np.nextafter(g - allowance, -np.inf)
+    return g, gamma(rows.length + 4) * magnitude * (1.0 + 4 * UNIT_ROUNDOFF)
 
 
 def min_upper(rows: Rows, values: np.ndarray, p: np.ndarray) -> np.ndarray:

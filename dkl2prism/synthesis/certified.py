@@ -26,10 +26,12 @@ x(s) ≤ F_σ(v')(s) − F_σ(V_σ)(s) ≤ p*_s·v' − p*_s·V_σ = p*_s·x. Wh
 If m = max x > 0, the set A where x = m lies in Q and every successor of a state of A is in A (p*_s puts
 mass ≥ lo > 0 on each of them and p*_s·x ≤ m), so A is closed and cannot reach T: a contradiction with
 A ⊆ Q. The candidate v' is the solve's v shifted down by η w, w the expected number of steps in Q under
-nature's final response (solved with the same LU): P v' = P v − η P w = v − η (w − 1) up to the solve's
-residual, so the check has a margin η per state. Where the check still fails the state is lowered (to
-its certified one-step value minus the margin for ``REPAIR_ROUNDS`` rounds, then to 0): lowering keeps
-every hypothesis, so whatever the loop ends with is certified.
+nature's response to the candidate (:func:`_shift_direction`): P v' = P v − η P w = v − η (w − 1) up to
+the solves' residuals, so the check has a margin η per state, and η (16 × v's Bellman residual, at least
+twice the check's own rounding allowance) costs η w(s) at s; where that is large (slowly absorbed states)
+v is first solved again more accurately. Where the check still fails the state is lowered (by its
+deficit divided by one minus its self-loop mass, plus the margin, for ``REPAIR_ROUNDS`` rounds, then to
+0): lowering keeps every hypothesis, so whatever the loop ends with is certified.
 
 **Upper bound p* of the robust optimum.** :func:`certify_optimum_upper`. If u ∈ [0, 1]ⁿ, u = 1 on the
 target and B(u) ≤ u at every state, then u ≥ V* (Knaster–Tarski: the least fixed point of a monotone map
@@ -54,21 +56,34 @@ from typing import Any
 import numpy as np
 
 from dkl2prism.errors import ImdpError
-from dkl2prism.synthesis.bellman import Rows, greedy, min_lower, min_upper, one_minus_up, row_values
+from dkl2prism.synthesis.bellman import (
+    UNIT_ROUNDOFF,
+    Rows,
+    greedy,
+    lower_allowance,
+    min_lower,
+    min_upper,
+    one_minus_up,
+    row_values,
+)
 
 SWITCH_TOLERANCE = 1e-10  # a state switches only to an action better by more than this (no cycling on ties)
 MAX_STRATEGY_ITERATIONS = 50
 MAX_NATURE_ITERATIONS = 50
 LU_MAX_ROW = 64  # a sparse LU only for systems with at most this many entries per row on average
-STEP_ROUNDS = 4  # greedy-then-solve rounds for the shift direction w (evaluate)
+LONG_RESTART, LONG_RESTARTS = 100, 10  # GMRES(100), at most 10 restarts, for the systems an LU cannot take
+STEP_ROUNDS = 4  # at most this many greedy-then-solve rounds for the shift direction w (evaluate)
+STEP_FAILS_LEFT = 0.01  # the rounds stop once the candidate fails at no more than this share of its live states
+STEP_TOLERANCE = 1e-3  # residual of w's solve: w is only the direction of the shift (the check decides)
 NATURE_TOLERANCE = 1e-13  # nature's policy iteration stops when a round moves no value by more than this
 NOISE_FLOOR = 1e-9  # ... or when, below this, the residual stops halving (rounding noise, not progress)
-REPAIR_ROUNDS = 40
+REPAIR_ROUNDS = 200  # lower repair rounds before failing states are set to 0 (each checks only what changed)
 # The upper check's repair raises a failing state to its certified one-step value plus η h: in a set of
 # tied actions this spreads like value iteration, so it gets more (cheap: only rows that see a raised
 # state are checked again) rounds before the rest is set to 1.
 UPPER_REPAIR_ROUNDS = 200
-MIN_SHIFT = 1e-13  # η never below this (a floor above the solve's rounding on well-conditioned rows)
+POLISH_LOSS = 1e-8  # above this largest shift η·w (100 × below the default precision), v is solved again (evaluate)
+MIN_SHIFT = 1e-13  # η of an evaluation with nothing to certify (no state reaches the target)
 
 Progress = Callable[[str], None]
 
@@ -121,17 +136,20 @@ class _LinearSolver:
     """Solves (I − P_QQ) x = b for a sequence of nature distributions P on one chain and one set Q.
 
     A sparse LU is the expensive step (≈ 0.3 s for 20 k states); successive systems differ in few rows, so
-    each new one is first tried by GMRES preconditioned with the last LU (two restarts of 20), and factored
-    anew only where that does not reach the accuracy of a direct solve. Only the estimate depends on this:
+    each new one is first tried by GMRES preconditioned with the last LU (two restarts of 30), and factored
+    anew only where that does not reach the accuracy of a direct solve. Where the rows are too long for an
+    LU, long-restart GMRES. ``converged`` says whether the last solve reached its tolerance (a solve that
+    did not still returns its best estimate). Only the estimate depends on this:
     every reported number is checked afterwards (module docstring)."""
 
     def __init__(self, chain: Rows, n: int, in_q: np.ndarray) -> None:
         self.n = n
         self.q = np.flatnonzero(in_q)
         self.lu: Any = None
-        self.exact = True  # whether self.lu is a complete LU (else an incomplete one)
         self.a: Any = None
         self.factorisations = 0
+        self.converged = True  # whether the last solve reached its tolerance
+        self._lu_of: Any = None
         self.retarget(chain)
 
     def retarget(self, chain: Rows) -> None:
@@ -161,6 +179,7 @@ class _LinearSolver:
         a = self.pattern.copy()
         a.data = np.concatenate([-p[self.off], diagonal])[self.slot]
         self.a = a
+        self.a_csr = a.tocsr()  # row-major for the products (the LU takes the column-major original)
 
     def _factor(self) -> None:
         import scipy.sparse as sp
@@ -172,7 +191,7 @@ class _LinearSolver:
                 self.lu = splu(self.a)
             except RuntimeError:  # singular in floating point (leaks below rounding): factor a nearby system
                 self.lu = splu((self.a + 1e-13 * sp.identity(self.q.size, format="csc")).tocsc())
-        self.exact = True
+        self._lu_of = self.a  # the system this LU factors
         self.factorisations += 1
 
     def solve(self, rhs: np.ndarray, tol: float = 1e-12, x0: np.ndarray | None = None) -> np.ndarray:
@@ -187,12 +206,35 @@ class _LinearSolver:
         with warnings.catch_warnings(), np.errstate(all="ignore"):
             # a breakdown of GMRES (nearly singular systems) shows as NaN and fails the test below: no news
             warnings.simplefilter("ignore", RuntimeWarning)
-            return self._solve(rhs, tol, x0)
+            x = self._solve(rhs, tol, x0)
+            a = self.a_csr
+            scale = max(1.0, float(np.max(np.abs(rhs), initial=0.0)))
+            self.converged = bool(np.all(np.isfinite(x)) and float(np.max(np.abs(a @ x - rhs), initial=0.0))
+                                  <= tol * scale)
+            return x
+
+    def polish(self, rhs: np.ndarray, x: np.ndarray) -> np.ndarray:
+        """x improved towards the exact solution of the current system: a fresh complete LU where the rows
+        allow one, with two steps of iterative refinement, else long-restart GMRES from x asked for the
+        rounding level. An estimate like every solve."""
+        from scipy.sparse.linalg import gmres
+
+        a = self.a_csr
+        with warnings.catch_warnings(), np.errstate(all="ignore"):
+            warnings.simplefilter("ignore", RuntimeWarning)
+            if self.a.nnz <= LU_MAX_ROW * max(1, a.shape[0]):
+                if not (self.lu is not None and self._lu_of is self.a):
+                    self._factor()
+                for _ in range(2):
+                    x = x + self.lu.solve(rhs - a @ x)
+                return np.asarray(x)
+            y, _ = gmres(a, rhs, x0=x, restart=LONG_RESTART, maxiter=LONG_RESTARTS, rtol=1e-16, atol=1e-17)
+            return np.asarray(y)
 
     def _solve(self, rhs: np.ndarray, tol: float, x0: np.ndarray | None) -> np.ndarray:
         from scipy.sparse.linalg import LinearOperator, gmres
 
-        a = self.a.tocsr()  # row-major for the products (the LU takes the column-major original)
+        a = self.a_csr
         scale = max(1.0, float(np.max(np.abs(rhs), initial=0.0)))
         # GMRES stops on a 2-norm test; ask it for a little more than the ∞-norm test below needs
         stop = {"rtol": tol * 1e-2, "atol": tol * 1e-2 * scale}
@@ -200,13 +242,10 @@ class _LinearSolver:
         def good(x: np.ndarray) -> bool:
             return bool(np.all(np.isfinite(x)) and float(np.max(np.abs(a @ x - rhs), initial=0.0)) <= tol * scale)
 
-        if self.lu is not None:
-            lu = self.lu
-            m = LinearOperator(a.shape, matvec=lu.solve, dtype=np.float64)
-            # an exact LU of a nearby system needs few iterations; an incomplete one more, and it is not
-            # factored again (≈ 6 s each on the refined 5D chain): what GMRES reaches with it is the estimate
-            x, _ = gmres(a, rhs, x0=lu.solve(rhs), M=m, restart=30, maxiter=2 if self.exact else 8, **stop)
-            if good(x) or not self.exact:
+        if self.lu is not None:  # an LU of a nearby system: a few preconditioned iterations
+            m = LinearOperator(a.shape, matvec=self.lu.solve, dtype=np.float64)
+            x, _ = gmres(a, rhs, x0=self.lu.solve(rhs), M=m, restart=30, maxiter=2, **stop)
+            if good(x):
                 return np.asarray(x)
         if x0 is not None and good(x0):
             return np.asarray(x0)
@@ -217,26 +256,20 @@ class _LinearSolver:
             self._factor()
             x = self.lu.solve(rhs)
             return np.asarray(x + self.lu.solve(rhs - a @ x))  # one step of iterative refinement
-        # long rows and slow absorption (refined 5D: 31 k states, 178 entries per row, 10⁵ expected steps):
-        # an incomplete LU (≈ 3 × the entries) as GMRES's preconditioner, kept for the next systems
-        from scipy.sparse.linalg import spilu
-
-        try:
-            self.lu = spilu(self.a, drop_tol=1e-3, fill_factor=3)
-            self.exact = False
-            self.factorisations += 1
-        except RuntimeError:
-            self.lu = None
-        m = None if self.lu is None else LinearOperator(a.shape, matvec=self.lu.solve, dtype=np.float64)
-        x, _ = gmres(a, rhs, x0=x, M=m, restart=30, maxiter=10, **stop)
+        # long rows and slow absorption (refined 5D: 31 k states, 200 entries per row, 10⁴ expected steps):
+        # an LU fills in hopelessly and an incomplete one is a poor preconditioner here (GMRES with it did
+        # not converge in 240 iterations, 3 s a solve), while unpreconditioned GMRES with a long restart
+        # does (≈ 300 iterations, 1.4 s): the Krylov space needs room for the slow modes
+        x, _ = gmres(a, rhs, x0=x, restart=LONG_RESTART, maxiter=LONG_RESTARTS, **stop)
         return np.asarray(x)
 
 
 def evaluate(chain: Rows, n: int, target: np.ndarray, guess: np.ndarray | None = None,
              solver: _LinearSolver | None = None) -> tuple[Evaluation, _LinearSolver]:
     """Nature's policy iteration for min over nature of P(F target) on a chain (estimates, not bounds).
-    Stops when nature's greedy response to the current values moves none of them by more than 1e-14 (one
-    Bellman step from a fixed point), or after MAX_NATURE_ITERATIONS solves. ``solver``: the previous
+    Stops when nature's greedy response to the current values moves none of them by more than
+    NATURE_TOLERANCE (one Bellman step from a fixed point; tighter where states are absorbed slowly, see
+    below), or after MAX_NATURE_ITERATIONS solves. ``solver``: the previous
     call's, reused (its factorisation as a preconditioner) when it is for the same chain and Q."""
     is_target = np.zeros(n, dtype=bool)
     is_target[target] = True
@@ -251,89 +284,184 @@ def evaluate(chain: Rows, n: int, target: np.ndarray, guess: np.ndarray | None =
         solver.retarget(chain)
     if not in_q.any():
         return Evaluation(base, greedy(chain, base).p, np.zeros(n), in_q, 0.0, 0, MIN_SHIFT), solver
+    v, p, residual, iterations = _nature_iteration(chain, solver, v, base, is_target, in_q, NATURE_TOLERANCE)
+    floor = _rounding_floor(chain, v, in_q)
+    shift = _shift(residual, floor)
+    steps = _shift_direction(chain, solver, v, p, shift, is_target, in_q)
+    slowest = float(np.max(steps[solver.q], initial=0.0))
+    if shift * slowest > POLISH_LOSS:
+        # The candidate gives up η w(s) = 16 · residual · w(s) at s, so where states are absorbed slowly
+        # (w up to 10⁸ on refined 2D products) a residual of 1e-13 costs 1e-4 of p̌. Then nature's
+        # iteration goes on with polished solves (a fresh LU and iterative refinement where the rows allow
+        # one) until its residual is that much smaller or rounding stops it; kept only if it is smaller.
+        tight = max(POLISH_LOSS / (16.0 * slowest), 0.0)
+        v2, p2, r2, more = _nature_iteration(chain, solver, v, base, is_target, in_q, tight, polish=True)
+        iterations += more
+        if r2 < residual:
+            v, p, residual, shift = v2, p2, r2, _shift(r2, floor)
+            steps = _shift_direction(chain, solver, v, p, shift, is_target, in_q)
+    return Evaluation(v, p, steps, in_q, residual, iterations, shift), solver
+
+
+def _nature_iteration(chain: Rows, solver: _LinearSolver, v: np.ndarray, base: np.ndarray, is_target: np.ndarray,
+                      in_q: np.ndarray, tolerance: float,
+                      polish: bool = False) -> tuple[np.ndarray, np.ndarray, float, int]:
+    """Nature's policy iteration from ``v``: greedy response, solve, until the response moves no value by
+    more than ``tolerance``, repeats, or stalls at the rounding level. Returns the values, the response p
+    they solve, the Bellman residual max |F(v) − v| on Q (what the certificate must absorb), the rounds."""
+    n = v.shape[0]
     q = solver.q
-    iterations = 0
     history: list[float] = []
     p = greedy(chain, v).p
+    iterations = 0
     for iterations in range(1, MAX_NATURE_ITERATIONS + 1):  # noqa: B007 (the count is returned)
         solver.set(p)
         rhs = np.bincount(chain.entry_row, weights=p * is_target[chain.col], minlength=n)[q]
         warm = v[q].copy()
+        x = solver.solve(rhs, x0=warm)
+        if polish:
+            x = solver.polish(rhs, x)
         v = base.copy()
-        v[q] = np.clip(np.nan_to_num(solver.solve(rhs, x0=warm), nan=0.0), 0.0, 1.0)
+        v[q] = np.clip(np.nan_to_num(x, nan=0.0), 0.0, 1.0)
         p_next = greedy(chain, v).p
         moved = float(np.max(np.abs(row_values(chain, p_next, v) - v)[in_q]))
         history.append(moved)
         # Exactly, nature's policy iteration lowers the values in every round and stops when its greedy
         # response repeats. In floating point the solve is accurate only to about (condition number) × u,
-        # so once the Bellman residual stops halving the rounds are trading rounding noise, not progress.
-        # (or, however large, after 8 rounds in which the last three did not halve it: the solver's
-        # accuracy is the floor then, e.g. an incomplete LU on a long-row chain)
+        # so once the Bellman residual stops halving the rounds are trading rounding noise, not progress
+        # (or, however large, after 8 rounds in which the last three did not halve it while the solver
+        # missed its tolerance: its accuracy is the floor then, e.g. GMRES on a slowly absorbed long-row chain).
         stalled = (len(history) >= 3 and moved <= NOISE_FLOOR and moved >= 0.5 * min(history[:-1])) or (
-            len(history) >= 8 and moved >= 0.5 * min(history[:-3]))
-        if moved <= NATURE_TOLERANCE or stalled or np.array_equal(p_next, p):
+            len(history) >= 8 and moved >= 0.5 * min(history[:-3]) and not solver.converged)
+        if moved <= tolerance or stalled or np.array_equal(p_next, p):
             break
         p = p_next
-    # the Bellman residual: how far nature's best response to v moves it (what the certificate must absorb)
     residual = max(history[-1], float(np.max(np.abs(row_values(chain, p, v) - v)[in_q])))
-    shift = _shift(residual)
-    # The shift direction w: expected steps in Q under nature's response to the *shifted* values v − η w.
-    # Against v alone, nature is indifferent between successors of (numerically) equal value; against
-    # v − η w it prefers those with the larger w, and w must account for that or the check fails on
-    # every tie. A few rounds of greedy-then-solve settle it (the systems differ in the tied rows only).
+    return v, p, residual, iterations
+
+
+def _shift_direction(chain: Rows, solver: _LinearSolver, v: np.ndarray, p: np.ndarray, shift: float,
+                     is_target: np.ndarray, in_q: np.ndarray) -> np.ndarray:
+    """The shift direction w of the lower candidate v' = v − η w: expected steps in Q under nature's
+    response to the candidate.
+
+    Against v alone, nature is indifferent between successors of (numerically) equal value; against v'
+    it prefers those with the larger w, and where that raises ν·w above w − 1 the check can fail. So: solve
+    w under nature's response to v (accurate to STEP_TOLERANCE: a residual r in w costs only η r of the
+    margin, w being a direction), check the candidate, and only where some state fails re-solve w under
+    nature's response to the candidate (the systems differ in the tied rows), up to STEP_ROUNDS times.
+    The direction kept is the one whose candidate fails at the fewest states; a solve that does not reach
+    its tolerance (nearly closed sets of tied successors) ends the rounds, and so does a candidate that
+    fails at no more than STEP_FAILS_LEFT of its live states (each round costs a solve and a check; the
+    repair of a few states costs little)."""
+    n = v.shape[0]
+    q = solver.q
     steps = np.zeros(n)
+    best_steps, best_fails = steps, -1
     p_w = p
     for _ in range(STEP_ROUNDS):
         solver.set(p_w)
-        previous = steps.copy()
-        warm_steps = steps[q] if np.all(np.isfinite(steps[q])) and steps[q].any() else None
-        steps[q] = np.nan_to_num(np.maximum(solver.solve(np.ones(q.size), tol=1e-8, x0=warm_steps), 1.0),
-                                 nan=np.inf, posinf=np.inf)
-        p_next = greedy(chain, np.where(np.isfinite(steps), v - shift * steps, 0.0)).p
-        # w is only the direction of the shift (the check decides): a few rounds, or until it settles
-        with np.errstate(invalid="ignore"):  # inf − inf where a state is never absorbed: not settled
-            change = np.abs(steps - previous)[q] / np.maximum(steps[q], 1.0)
-        settled = bool(np.all(np.isfinite(change)) and np.max(change, initial=0.0) < 1e-3)
-        if np.array_equal(p_next, p_w) or settled:
+        warm_steps = steps[q] if best_fails >= 0 else None
+        x = solver.solve(np.ones(q.size), tol=STEP_TOLERANCE, x0=warm_steps)
+        if not solver.converged:
+            break
+        steps = np.zeros(n)
+        steps[q] = np.maximum(x, 1.0)
+        candidate = _shifted(v, steps, shift, is_target, in_q)
+        fails = int(np.count_nonzero(_lower_check_fails(chain, candidate, in_q)))
+        if best_fails < 0 or fails < best_fails:
+            best_steps, best_fails = steps, fails
+        if fails <= STEP_FAILS_LEFT * np.count_nonzero(in_q & (candidate > 0)):
+            break  # the repair of certify_lower mends a few states cheaply (it re-checks only what changed)
+        p_next = greedy(chain, candidate).p
+        if np.array_equal(p_next, p_w):
             break
         p_w = p_next
-    return Evaluation(v, p, steps, in_q, residual, iterations, shift), solver
+    if best_fails < 0:  # not even the first solve converged: unit steps (the check and its repair decide)
+        return np.where(in_q, 1.0, 0.0)
+    return best_steps
 
 
-def _shift(residual: float) -> float:
-    return max(MIN_SHIFT, 16.0 * residual)
+def _rounding_floor(chain: Rows, values: np.ndarray, in_q: np.ndarray) -> float:
+    """The least useful η: twice the largest rounding allowance of :func:`~dkl2prism.synthesis.bellman.min_lower`
+    at the estimate over the rows of Q, plus a few units of rounding for forming v − η w. A margin below it
+    cannot pass the check; one much above it costs η w(s) of p̌ for nothing where w is large (slowly
+    absorbed states)."""
+    if not in_q.any():
+        return MIN_SHIFT
+    allowance = lower_allowance(chain, values, greedy(chain, values).lam)
+    return float(2.0 * np.max(allowance[in_q]) + 8 * UNIT_ROUNDOFF)
+
+
+def _shift(residual: float, floor: float) -> float:
+    """η: 16 × the Bellman residual (the margin η − residual must stay positive with room), at least ``floor``."""
+    return max(floor, 16.0 * residual)
+
+
+def _shifted(values: np.ndarray, steps: np.ndarray, eta: float, is_target: np.ndarray,
+             in_q: np.ndarray) -> np.ndarray:
+    """The lower candidate: 1 on the target, clip(v − η w, 0, 1) on Q, 0 elsewhere."""
+    out = np.where(is_target, 1.0, 0.0)
+    out[in_q] = np.clip(values[in_q] - eta * steps[in_q], 0.0, 1.0)
+    return out
+
+
+def _lower_check_fails(chain: Rows, v: np.ndarray, in_q: np.ndarray) -> np.ndarray:
+    """(n,) bool: the states of Q with v > 0 where the float-sound F_σ(v) ≥ v does not hold."""
+    live = in_q & (v > 0)
+    return live & (min_lower(chain, v, greedy(chain, v).lam) < v)
 
 
 def certify_lower(chain: Rows, n: int, target: np.ndarray, ev: Evaluation) -> Certificate:
-    """A certified lower bound of min over nature of P(F target) under the chain (module docstring)."""
+    """A certified lower bound of min over nature of P(F target) under the chain (module docstring).
+
+    The repair: a failing state s (F(v)(s) < v(s)) is lowered to v(s) − (v(s) − F(v)(s)) / (1 − μ_s) − η w_s,
+    μ_s the mass nature's response puts on s itself (lowering v(s) by δ lowers F(v)(s) by μ_s δ, so this
+    is the value that passes after its own change: Gauss–Seidel on the self-loop), minus the margin. Only
+    the rows that see a lowered state are checked again (no other row's check can change); after
+    REPAIR_ROUNDS rounds the failing states are set to 0, after twice that every live state. A last check
+    over every row confirms the result (the bound reported is only ever one that passed it whole)."""
     is_target = np.zeros(n, dtype=bool)
     is_target[target] = True
     eta = ev.shift
-    v = np.where(is_target, 1.0, 0.0)
     finite = np.isfinite(ev.steps)
-    v[ev.in_q & finite] = np.clip(ev.values - eta * np.where(finite, ev.steps, 0.0), 0.0, 1.0)[ev.in_q & finite]
+    v = _shifted(ev.values, np.where(finite, ev.steps, np.inf), eta, is_target, ev.in_q & finite)
+    v[~finite] = 0.0
+    margin = eta * np.where(finite, np.maximum(ev.steps, 1.0), 1.0)
+    self_entry = chain.col == chain.entry_row  # one row per state: row s is state s
     moved = np.zeros(n, dtype=bool)
     reset = np.zeros(n, dtype=bool)
     rounds = 0
+    check = np.arange(n, dtype=np.int64)  # the states (= rows) to check: all, then those that see a change
     while True:
         rounds += 1
-        live = ev.in_q & (v > 0)
-        if not live.any():
-            break
-        bound = min_lower(chain, v, greedy(chain, v).lam)
-        fail = live & (bound < v)
-        if not fail.any():
-            break
-        moved |= fail
-        if rounds <= REPAIR_ROUNDS:  # below the certified one-step value by a margin of η w
-            margin = eta * np.where(finite[fail], ev.steps[fail], 1.0)
-            v[fail] = np.clip(bound[fail] - margin, 0.0, 1.0)
+        sub, entries = chain.subset(check)
+        g = greedy(sub, v)
+        bound = min_lower(sub, v, g.lam)
+        failing = (ev.in_q[check] & (v[check] > 0)) & (bound < v[check])
+        fail = check[failing]
+        if fail.size == 0:
+            if check.size == n:
+                break
+            check = np.arange(n, dtype=np.int64)  # the confirming check over every row
+            continue
+        moved[fail] = True
+        if rounds <= REPAIR_ROUNDS:
+            mu = np.bincount(sub.entry_row, weights=np.where(self_entry[entries], g.p, 0.0), minlength=check.size)
+            mu = np.minimum(mu[failing], 1.0 - 1e-12)
+            deficit = (v[fail] - bound[failing]) / (1.0 - mu)
+            v[fail] = np.clip(v[fail] - deficit * (1 + 1e-9) - margin[fail], 0.0, 1.0)
         elif rounds <= 2 * REPAIR_ROUNDS:
             v[fail] = 0.0
         else:  # give up on what is left: 0 is always a lower bound
-            v[live] = 0.0
-            fail = live
-        reset |= fail & (v == 0.0)
+            fail = np.flatnonzero(ev.in_q & (v > 0))
+            v[fail] = 0.0
+        reset[fail[v[fail] == 0.0]] = True
+        changed = np.zeros(n, dtype=bool)
+        changed[fail] = True
+        sees = changed.copy()
+        sees[chain.entry_row[changed[chain.col]]] = True
+        check = np.flatnonzero(sees)
     return Certificate(v, eta, int(moved.sum()), int(reset.sum()), rounds)
 
 
@@ -589,7 +717,7 @@ def certified_synthesis(full: Rows, row_group: np.ndarray, n: int, start_rows: n
     t1 = time.perf_counter()
     t["improve"] = t1 - t0
     # u = v + η h must absorb the residual of v and the one-step gain left to the other actions
-    eta = _shift(ev.residual) + 2.0 * max(gain, 0.0)
+    eta = ev.shift + 2.0 * max(gain, 0.0)
     optimum = certify_optimum_upper(full, row_group, n, target, zero, ev.values, ev.steps, p_all, eta, rows)
     t2 = time.perf_counter()
     t["optimum"] = t2 - t1
