@@ -1,7 +1,8 @@
 """Command line: arguments → configuration → pipeline. Thin by design.
 
 Exit codes: 0 success, 2 bad input (one-line message, no traceback), 1 internal error (a bug: one line
-asking to report it; the traceback goes to the log), 130 interrupted (re-run to resume).
+asking to report it; the traceback goes to the log), 130 interrupted by SIGINT (Ctrl-C) and 143 by SIGTERM
+(both: finished stages are kept; re-run to resume).
 """
 
 from __future__ import annotations
@@ -9,7 +10,9 @@ from __future__ import annotations
 import argparse
 import logging
 import os
+import signal
 import sys
+import threading
 import time
 import traceback
 import warnings
@@ -26,6 +29,31 @@ from dkl2prism.report import Reporter
 EXIT_BAD_INPUT = 2
 EXIT_INTERNAL = 1
 EXIT_INTERRUPTED = 130
+EXIT_TERMINATED = 143  # 128 + SIGTERM, as a shell reports a process ended by it
+
+
+class Terminated(KeyboardInterrupt):
+    """SIGTERM, raised in the main thread by the handler :func:`main` installs. A KeyboardInterrupt, so
+    every path that cleans up after Ctrl-C (the background export, worker threads, atomic writes) does the
+    same after a `kill` or a job scheduler's stop."""
+
+
+def _raise_terminated(signum: int, frame: object) -> None:
+    raise Terminated()
+
+
+@contextmanager
+def _sigterm_as_interrupt() -> Iterator[None]:
+    """While the command runs, SIGTERM raises :class:`Terminated` (only the main thread can set handlers;
+    elsewhere, e.g. main() called from a worker thread, the signal keeps its disposition)."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    old = signal.signal(signal.SIGTERM, _raise_terminated)
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGTERM, old)
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -130,13 +158,14 @@ def main(argv: list[str] | None = None) -> int:
             warnings.filterwarnings("ignore", category=DeprecationWarning)
             warnings.filterwarnings("default", category=DeprecationWarning, module=r"dkl2prism")
             _route_warnings(rep)
-            rc = _main_guarded(args, rep, log)
+            with _sigterm_as_interrupt():
+                rc = _main_guarded(args, rep, log)
     finally:
         warnings.showwarning = old_showwarning
         _close_log(log)
         if log_stream is not None:
             log_stream.close()
-    if rc == EXIT_INTERRUPTED and argv is None:
+    if rc in (EXIT_INTERRUPTED, EXIT_TERMINATED) and argv is None:
         # Run as the program: leave now. CPython 3.11 remembers a KeyboardInterrupt that passed through
         # C-level evaluation (torch) even when we caught it, and would then end the process by SIGINT
         # (status -2) instead of 130. Everything worth keeping is flushed and atomically written already.
@@ -153,11 +182,12 @@ def _main_guarded(args: argparse.Namespace, rep: CliReporter, log: logging.Logge
         print(f"error: {e}", file=sys.stderr)
         log.error("bad input: %s", e)
         return e.exit_code
-    except KeyboardInterrupt:
-        msg = "interrupted: finished stages are kept; run the same command again to resume"
+    except KeyboardInterrupt as e:
+        how = "terminated" if isinstance(e, Terminated) else "interrupted"
+        msg = f"{how}: finished stages are kept; run the same command again to resume"
         print(msg, file=sys.stderr)
         log.error(msg)
-        return EXIT_INTERRUPTED
+        return EXIT_TERMINATED if isinstance(e, Terminated) else EXIT_INTERRUPTED
     except Exception as e:  # noqa: BLE001 - the one place that catches bugs
         tb = traceback.format_exc()
         log.error("internal error\n%s", tb)

@@ -230,13 +230,22 @@ class _Export:
 
         write_drn_and_prism(self.imdp, self.out / "imdp.drn", self.out / "imdp")
 
+    def _write_in_child(self) -> None:
+        import signal
+
+        # Ctrl-C or SIGTERM reach the whole process group: the child just ends (no traceback of its own);
+        # the parent handles the signal, stops it and removes what it left (stop)
+        signal.signal(signal.SIGINT, signal.SIG_DFL)
+        signal.signal(signal.SIGTERM, signal.SIG_DFL)
+        self._write()
+
     def start(self, imdp: Any, background: bool = True) -> None:
         import multiprocessing as mp
         import os
 
         self.imdp = imdp
         if background and (os.cpu_count() or 1) > 1 and "fork" in mp.get_all_start_methods():
-            self.proc = mp.get_context("fork").Process(target=self._write, name="dkl2prism-export")
+            self.proc = mp.get_context("fork").Process(target=self._write_in_child, name="dkl2prism-export")
             self.proc.start()
         else:
             self._write()

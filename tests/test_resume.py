@@ -22,7 +22,7 @@ from typing import Any
 import numpy as np
 import pytest
 
-from dkl2prism.cli import EXIT_INTERRUPTED, main
+from dkl2prism.cli import EXIT_INTERRUPTED, EXIT_TERMINATED, main
 from dkl2prism.errors import RunDirError
 from dkl2prism.io.rundir import RunDir
 
@@ -30,6 +30,7 @@ ROOT = Path(__file__).resolve().parents[1]
 FIXTURES = Path(__file__).resolve().parent / "fixtures"
 TINY = FIXTURES / "tiny.toml"
 OUTPUTS = ("imdp.drn", "imdp.tra", "imdp.lab", "imdp.sta")
+EXIT_WITHIN_S = 2.0  # issue 17: a signal ends the run within this, at any stage
 
 
 def command(out: Path, task: Path = TINY) -> list[str]:
@@ -58,12 +59,30 @@ def _default_signals() -> None:
     signal.signal(signal.SIGTERM, signal.SIG_DFL)
 
 
-def interrupted_at(out: Path, tmp_path: Path, stage: str, sig: signal.Signals) -> tuple[int, str]:
-    """Start a run, wait until ``stage`` has started (the hook's marker file), send ``sig``; (returncode, stderr)."""
+def survivors(pgid: int) -> list[str]:
+    """The live processes (not zombies) of a process group, as "pid (name)", read from /proc."""
+    found = []
+    for stat in Path("/proc").glob("[0-9]*/stat"):
+        try:
+            text = stat.read_text()
+        except OSError:  # ended while we looked
+            continue
+        name_end = text.rindex(")")
+        fields = text[name_end + 2:].split()  # state, ppid, pgrp, ...
+        if int(fields[2]) == pgid and fields[0] != "Z":
+            found.append(f"{stat.parent.name} ({text[text.index('(') + 1:name_end]})")
+    return found
+
+
+def interrupted_at(out: Path, tmp_path: Path, stage: str, sig: signal.Signals,
+                   task: Path = TINY) -> tuple[int, str]:
+    """Start a run, wait until ``stage`` has started (the hook's marker file), send ``sig``; (returncode, stderr).
+    The run must end within EXIT_WITHIN_S of the signal and leave no process of its group behind."""
     marker = tmp_path / f"stopped-at-{stage}"
     errfile = tmp_path / f"stderr-{stage}.txt"
     with open(errfile, "w") as err:
-        proc = subprocess.Popen(command(out), cwd=ROOT, stderr=err, stdout=subprocess.DEVNULL, start_new_session=True,
+        proc = subprocess.Popen(command(out, task), cwd=ROOT, stderr=err, stdout=subprocess.DEVNULL,
+                                start_new_session=True,
                                 env=env(DKL2PRISM_TEST_STOP_AT=stage, DKL2PRISM_TEST_STOP_FILE=str(marker),
                                         PYTHONFAULTHANDLER="1"),
                                 preexec_fn=_default_signals)
@@ -74,8 +93,10 @@ def interrupted_at(out: Path, tmp_path: Path, stage: str, sig: signal.Signals) -
                 assert time.monotonic() < deadline, f"stage {stage} never started"
                 time.sleep(0.05)
             os.killpg(proc.pid, sig)  # the whole process group, as Ctrl-C in a terminal or a job kill does
+            sent = time.monotonic()
             try:
                 rc = proc.wait(timeout=120)
+                took = time.monotonic() - sent
             except subprocess.TimeoutExpired:
                 # say where it hangs: SIGABRT makes the fault handler print every thread's stack to stderr
                 os.killpg(proc.pid, signal.SIGABRT)
@@ -86,6 +107,12 @@ def interrupted_at(out: Path, tmp_path: Path, stage: str, sig: signal.Signals) -
             if proc.poll() is None:
                 proc.kill()
                 proc.wait()
+    if sig != signal.SIGKILL:  # (SIGKILL ends the group at once by itself)
+        assert took < EXIT_WITHIN_S, f"the run took {took:.1f} s to exit after {sig.name} in stage {stage}"
+        deadline = time.monotonic() + 2.0  # a dying child may need a moment to be gone
+        while survivors(proc.pid) and time.monotonic() < deadline:
+            time.sleep(0.05)
+        assert not survivors(proc.pid), f"left behind after {sig.name} in stage {stage}: {survivors(proc.pid)}"
     return rc, errfile.read_text()
 
 
@@ -160,6 +187,43 @@ def test_sigint_mid_stage_exits_130_and_resumes_to_the_same_result(baseline: Pat
     assert "[posterior_bounds] posterior mean/variance bounds: cached" in log  # from the cache
     assert "[transitions] transition intervals (4 actions × 64 cells) ..." in log  # the interrupted stage reruns
     assert_same_result(baseline, out)
+
+
+@pytest.mark.parametrize(("stage", "sig"), [
+    ("learn", signal.SIGTERM), ("posterior_bounds", signal.SIGINT), ("synthesis", signal.SIGTERM),
+    ("export", signal.SIGTERM),
+])
+def test_a_signal_in_any_stage_ends_the_run_at_once_and_it_resumes(baseline: Path, tmp_path: Path, stage: str,
+                                                                    sig: signal.Signals) -> None:
+    """Every stage of the tiny task (transitions: the test above; relaxation: the DKL test below): exit
+    within EXIT_WITHIN_S with 130 (SIGINT) or 143 (SIGTERM), no process left in the run's group (the
+    background export included), no temporary file, and the rerun gives the same bytes."""
+    out = tmp_path / "run"
+    rc, err = interrupted_at(out, tmp_path, stage, sig)
+    how = "terminated" if sig == signal.SIGTERM else "interrupted"
+    assert rc == (EXIT_TERMINATED if sig == signal.SIGTERM else EXIT_INTERRUPTED), err
+    assert err.strip().splitlines()[-1] == f"{how}: finished stages are kept; run the same command again to resume"
+    assert "Traceback" not in err
+    assert_incomplete(out)
+    run_to_end(out)
+    assert_same_result(baseline, out)
+
+
+def test_a_signal_during_the_network_relaxation_ends_the_run_and_it_resumes(tmp_path: Path) -> None:
+    """The relaxation stage exists only for a model with networks: a tiny S-DKL task, interrupted there and
+    resumed, against the same task run uninterrupted."""
+    task = tmp_path / "tiny_dkl.toml"
+    task.write_text(TINY.read_text().replace('kind = "gp"', 'kind = "s-dkl"\nhidden = [8]\nepochs = 3')
+                    .replace('system = "sys2d"', f'system = "{ROOT / "models" / "sys2d.py"}"'))
+    whole = tmp_path / "whole"
+    run_to_end(whole, task)
+    out = tmp_path / "run"
+    rc, err = interrupted_at(out, tmp_path, "relaxation", signal.SIGTERM, task)
+    assert rc == EXIT_TERMINATED, err
+    assert "Traceback" not in err
+    assert_incomplete(out)
+    run_to_end(out, task)
+    assert_same_result(whole, out)
 
 
 def test_sigkill_mid_stage_resumes_to_the_same_result(baseline: Path, tmp_path: Path) -> None:
