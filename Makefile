@@ -22,7 +22,7 @@ demo: setup
 	$(PY) -m dkl2prism run specs/sys2d_phi2.toml --out runs/demo
 
 lint: setup
-	.venv/bin/ruff check dkl2prism
+	.venv/bin/ruff check dkl2prism tests benchmarks
 	.venv/bin/mypy dkl2prism
 
 test: setup lint

@@ -128,6 +128,29 @@ def storm_sweep_ns(product: Product) -> float:
     return 1e9 * max(times[1] - times[0], 0.0) / 10 / product.n_transitions
 
 
+def certified_only(name: str) -> None:
+    """The certified engine alone on a case, one line: for an A/B of two versions of the engine on the same
+    products, e.g. ``PYTHONPATH=/tmp/old .venv/bin/python benchmarks/synthesis_engines.py --certified-only``
+    with /tmp/old a ``git worktree`` of the older commit (PYTHONPATH comes before the installed package)."""
+    import dkl2prism
+
+    run, spec, which = CASES[name]
+    if not (ROOT / run / "stages" / "imdp").is_dir():
+        print(f"{name}: {run} has no IMDP stages; skipped (make the run first)")
+        return
+    task = load_task(ROOT / spec)
+    product = build_product(imdps_of_run(ROOT / run)[which], ltlf_to_dfa(task.formula, tuple(task.regions)))
+    t0 = time.perf_counter()
+    res = storm.synthesize(product)
+    total = time.perf_counter() - t0
+    init, tm = product.initial_state_of_cell, res.timings
+    q_yes = int(np.sum(res.p_lo[init] >= THRESHOLD))
+    print(f"{name} ({Path(dkl2prism.__file__).parent}): total {total:.1f} s (build {tm.build_s:.1f} / Storm "
+          f"{tm.storm_s:.1f} / improve {tm.improve_s:.1f} / certify {tm.certify_s:.1f} / p* {tm.optimum_s:.1f}); "
+          f"gap max {np.max(res.p_star[init] - res.p_lo[init]):.1e}; Q^yes cells {q_yes}; "
+          f"mean p_lo {float(res.p_lo[init].mean()):.9f}", flush=True)
+
+
 def run_case(name: str) -> dict[str, Any] | None:
     run, spec, which = CASES[name]
     run_dir = ROOT / run
@@ -198,12 +221,18 @@ def main() -> None:
     ap.add_argument("--only", help="comma-separated case names: " + ", ".join(CASES))
     ap.add_argument("--json", default=str(ROOT / "benchmarks" / "results" / "synthesis_engines.json"))
     ap.add_argument("--memory", action="store_true", help="also the peak memory of each engine alone (slower)")
+    ap.add_argument("--certified-only", action="store_true",
+                    help="only the certified engine, one line per case, nothing written (A/B of engine versions)")
     ap.add_argument("--one", nargs=2, metavar=("CASE", "ENGINE"), help=argparse.SUPPRESS)  # --memory's child
     args = ap.parse_args()
     if args.one:
         one_engine(*args.one)
         return
     names = args.only.split(",") if args.only else list(CASES)
+    if args.certified_only:
+        for name in names:
+            certified_only(name)
+        return
     results: dict[str, Any] = {"machine": f"{platform.machine()}, {__import__('os').cpu_count()} cores, "
                                           f"Python {platform.python_version()}",
                                "date": time.strftime("%Y-%m-%d %H:%M"), "cases": {}}

@@ -63,10 +63,20 @@ def simulate_controller(system: Any, ctrl: Any, x0: np.ndarray, horizon: int, rn
 
 
 def validate_run(run_dir: Path, cells: int, runs: int, horizon: int, seed: int, rep: Any) -> dict[str, Any]:
-    from dkl2prism.pipeline import write_json
+    """Simulate the run's controller on the true system and compare with its bounds (module docstring);
+    writes validation.json and the plots into the run directory, holding its lock (a run or export
+    writing it at the same time is refused, and this is refused while one does)."""
+    from dkl2prism.io.rundir import run_dir_lock
     from dkl2prism.runner import load_run
 
     run = load_run(run_dir)
+    with run_dir_lock(Path(run_dir)):
+        return _validate(run, Path(run_dir), cells, runs, horizon, seed, rep)
+
+
+def _validate(run: Any, run_dir: Path, cells: int, runs: int, horizon: int, seed: int, rep: Any) -> dict[str, Any]:
+    from dkl2prism.pipeline import write_json
+
     task = run.task()  # the task the run was made with (task.toml and the system file kept in the run)
     if not task.system.has_simulator:
         raise Dkl2PrismError("validation needs a simulator (a benchmark system with known dynamics); this run was "

@@ -20,10 +20,10 @@ from dkl2prism.abstraction import (
     rows_of_imdp,
 )
 from dkl2prism.abstraction.builder import _make_room
-from dkl2prism.imdp.rounding import room_below_one as _room
 from dkl2prism.bounds.transitions import TINY
 from dkl2prism.errors import ImdpError
 from dkl2prism.imdp import IMDP, SINK_ACTION
+from dkl2prism.imdp.rounding import room_below_one as _room
 from dkl2prism.partition import Partition, grid_partition
 from dkl2prism.systems import Box
 
@@ -131,7 +131,8 @@ def assert_rows_sound(
                 delta, lump_hi = lo[-1], hi[-1]
                 assert 0 < delta <= LUMP_EPSILON and lump_hi >= LUMP_EPSILON
                 # (a lump of upper bound 1 holds any mass; the float sum of the sampled masses may read 1 + 1e-16)
-                assert np.all((p_drop <= lump_hi) | (lump_hi >= 1.0)), f"row {r}: dropped mass above the lump's upper bound"
+                assert np.all((p_drop <= lump_hi) | (lump_hi >= 1.0)), \
+                    f"row {r}: dropped mass above the lump's upper bound"
                 # the mapping of docs/soundness.md §2: a shortfall below δ is taken from the kept successors' slack
                 slack = (pk - lo[kept]).clip(min=0).sum(axis=1) + out_slack
                 assert np.all(slack >= np.maximum(delta - p_drop, 0))

@@ -593,3 +593,28 @@ def test_version(capsys: pytest.CaptureFixture[str]) -> None:
         main(["--version"])
     assert exc.value.code == 0
     assert capsys.readouterr().out.strip() == f"dkl2prism {dkl2prism.__version__}"
+
+
+def test_validate_is_refused_while_another_process_writes_the_run(capsys: pytest.CaptureFixture[str],
+                                                                  finished_run: Path, tmp_path: Path) -> None:
+    """validate writes validation.json and plots into the run: it takes the run directory's lock, so it
+    stops at once (exit 2, the holder's PID) while a run or export holds it, and writes nothing."""
+    import subprocess
+    import sys
+
+    run = run_copy(finished_run, tmp_path)
+    holder = subprocess.Popen(
+        [sys.executable, "-c", "import sys, time; from pathlib import Path; from dkl2prism.io.rundir import "
+         "lock_run_dir; lock_run_dir(Path(sys.argv[1])); print('locked', flush=True); time.sleep(60)", str(run)],
+        stdout=subprocess.PIPE, text=True)
+    try:
+        assert holder.stdout is not None and holder.stdout.readline().strip() == "locked"
+        before = files_under(run)
+        rc, _, err = run_cli(capsys, "validate", run, "--cells", "4", "--runs", "10")
+        assert_bad_input(rc, err, rf"is in use by process {holder.pid}; wait for it or choose another")
+        assert files_under(run) == before
+    finally:
+        holder.kill()
+        holder.wait()
+    rc, _, _ = run_cli(capsys, "validate", run, "--cells", "4", "--runs", "10")  # the holder is gone
+    assert rc == 0 and (run / "validation.json").is_file()

@@ -15,13 +15,13 @@ import re
 from fractions import Fraction
 
 import numpy as np
+from test_synthesis_engine import exact_vertices
 
 from dkl2prism.abstraction import build_imdp
 from dkl2prism.bounds.transitions import TINY
 from dkl2prism.imdp.drn import write_drn
 from dkl2prism.partition import grid_partition
 from dkl2prism.systems import Box
-from test_synthesis_engine import exact_vertices
 
 ENTRY_RE = re.compile(r"^\t\t(\d+) : \[([^,\]]+), ([^\]]+)\]$")
 STATE_RE = re.compile(r"^state (\d+)")

@@ -542,6 +542,40 @@ def test_a_damaged_stage_file_is_recomputed_to_the_same_result(baseline: Path, t
     assert (out / "imdp.drn").read_bytes() == (baseline / "imdp.drn").read_bytes()
 
 
+def test_a_second_run_into_a_busy_directory_exits_2_at_once(tmp_path: Path) -> None:
+    """Issue 17: while one `dkl2prism run` writes runs/x (held inside a stage by the test hook), a second one
+    into the same directory exits 2 at once naming the first's PID, and changes nothing; so does an export
+    into it. The first then ends normally on SIGINT."""
+    out = tmp_path / "run"
+    marker = tmp_path / "stopped"
+    first = subprocess.Popen(command(out), cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+                             start_new_session=True, preexec_fn=_default_signals,
+                             env=env(DKL2PRISM_TEST_STOP_AT="transitions", DKL2PRISM_TEST_STOP_FILE=str(marker)))
+    try:
+        deadline = time.monotonic() + 240
+        while not marker.exists():
+            assert first.poll() is None and time.monotonic() < deadline, "the first run never reached its stage"
+            time.sleep(0.05)
+        before = sorted(p.relative_to(out).as_posix() for p in out.rglob("*"))
+        busy = f"is in use by process {first.pid}; wait for it or choose another --out"
+        for second, says in ((command(out), busy),
+                             # an export reads the run first: an unfinished one is refused before any lock
+                             ([sys.executable, "-m", "dkl2prism", "export", str(out)],
+                              "holds an incomplete run (no manifest.json: the run was interrupted or is still "
+                              "running)")):
+            t0 = time.monotonic()
+            proc = subprocess.run(second, cwd=ROOT, env=env(), capture_output=True, text=True, timeout=120)
+            assert proc.returncode == 2 and says in proc.stderr, proc.stderr
+            assert time.monotonic() - t0 < 30  # interpreter start-up and imports; no waiting for the lock
+        assert sorted(p.relative_to(out).as_posix() for p in out.rglob("*")) == before
+        os.killpg(first.pid, signal.SIGINT)
+        assert first.wait(timeout=60) == EXIT_INTERRUPTED
+    finally:
+        if first.poll() is None:
+            first.kill()
+            first.wait()
+
+
 CREEPING_STORM = r"""
 import os, sys, time
 import numpy as np

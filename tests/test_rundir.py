@@ -316,7 +316,7 @@ def test_a_second_writer_is_refused_at_once_and_a_dead_holder_leaves_no_lock(tmp
     unlock_run_dir(path)
 
 
-@pytest.mark.parametrize("damage", ["truncated", "empty", "other arrays", "not a zip"])
+@pytest.mark.parametrize("damage", ["truncated", "empty", "other arrays", "not a zip", "other values"])
 def test_a_damaged_stage_file_is_recomputed_with_one_warning(tmp_path: Path, damage: str) -> None:
     run = RunDir.create(tmp_path / "run", CONFIG)
     key = stage_key("bounds", 1)
@@ -330,6 +330,9 @@ def test_a_damaged_stage_file_is_recomputed_with_one_warning(tmp_path: Path, dam
     elif damage == "other arrays":
         with open(npz, "wb") as f:
             np.savez(f, b=np.zeros(2))
+    elif damage == "other values":  # a valid file with the right array names (say, another key's): the digest
+        with open(npz, "wb") as f:
+            np.savez(f, a=np.arange(1000.0) + 1.0)
     else:
         npz.write_bytes(b"not a zip")
     with pytest.warns(UserWarning, match=rf"{key}\.npz are corrupted .*: recomputing the stage") as record:

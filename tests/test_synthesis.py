@@ -15,7 +15,7 @@ from dkl2prism.spec import build_product, ltlf_to_dfa
 from dkl2prism.spec.product import Product
 from dkl2prism.synthesis import check_imdp, evaluate_strategy, lump_zero_lower_bounds, synthesize
 from dkl2prism.synthesis.reference import reachability, resolve_rows
-from dkl2prism.synthesis.storm import strategy_rows, build_storm_model, check_reachability
+from dkl2prism.synthesis.storm import build_storm_model, check_reachability, strategy_rows
 
 needs_mona = pytest.mark.skipif(shutil.which("mona") is None, reason="mona is not installed")
 

@@ -36,7 +36,8 @@ import re
 import sys
 import warnings
 import zipfile
-from collections.abc import Mapping, Sequence
+from collections.abc import Iterator, Mapping, Sequence
+from contextlib import contextmanager
 from pathlib import Path
 from typing import Any
 
@@ -96,6 +97,18 @@ def lock_run_dir(root: Path) -> None:
     os.ftruncate(fd, 0)
     os.write(fd, str(os.getpid()).encode())
     _HELD[key] = fd
+
+
+@contextmanager
+def run_dir_lock(root: Path) -> Iterator[None]:
+    """:func:`lock_run_dir` for a block: released at its end unless this process already held it before."""
+    held_before = root.resolve() in _HELD
+    lock_run_dir(root)
+    try:
+        yield
+    finally:
+        if not held_before:
+            unlock_run_dir(root)
 
 
 def unlock_run_dir(root: Path) -> None:
@@ -353,10 +366,13 @@ class RunDir:
                 raise TypeError(f"stage {name}: array {k!r} must be a numpy array of a plain dtype")
         npz.parent.mkdir(parents=True, exist_ok=True)
         named: dict[str, Any] = dict(arrays)
-        with atomic_path(npz) as tmp, open(tmp, "wb") as f:
-            np.savez(f, **named)  # a file object: np.savez would append '.npz' to a path
+        with atomic_path(npz) as tmp:
+            with open(tmp, "wb") as f:
+                np.savez(f, **named)  # a file object: np.savez would append '.npz' to a path
+            with open(tmp, "rb") as f:  # just written: read back from the page cache
+                digest = hashlib.file_digest(f, "sha256").hexdigest()
         record = {"name": name, "key": key, "files": [self._rel(npz), self._rel(js)],
-                  "arrays": sorted(arrays), "saved": _now()}
+                  "arrays": sorted(arrays), "sha256": digest, "saved": _now()}
         atomic_write_text(js, _json_text({"stage": record, "meta": dict(meta)}))
         self._stages[name] = {k: record[k] for k in ("name", "key", "files")}
 
@@ -377,10 +393,16 @@ class RunDir:
         record = _read_json(js, f"stage {name!r} metadata")
         if record.get("stage", {}).get("key") != key or not isinstance(record.get("meta"), dict):
             raise RunDirError(f"stage metadata {js} is corrupted (wrong key); delete it to recompute the stage")
+        recorded = record.get("stage", {}).get("sha256")  # absent in stages saved before digests were kept
         try:
             # our own file object, closed on every path (np.load leaves a path's file open when it fails)
-            with open(npz, "rb") as f, np.load(f, allow_pickle=False) as z:
-                arrays = {k: z[k] for k in z.files}
+            with open(npz, "rb") as f:
+                if recorded is not None and hashlib.file_digest(f, "sha256").hexdigest() != recorded:
+                    raise RunDirError(f"stage arrays {npz} are corrupted (their SHA-256 is not the one recorded "
+                                      f"in {js.name}); delete the file to recompute the stage")
+                f.seek(0)
+                with np.load(f, allow_pickle=False) as z:
+                    arrays = {k: z[k] for k in z.files}
         except (OSError, ValueError, zipfile.BadZipFile, EOFError) as err:
             raise RunDirError(f"stage arrays {npz} are corrupted ({err}); delete the file to recompute the stage") \
                 from None

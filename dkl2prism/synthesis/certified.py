@@ -58,6 +58,7 @@ import numpy as np
 from dkl2prism.errors import ImdpError
 from dkl2prism.synthesis.bellman import (
     UNIT_ROUNDOFF,
+    Greedy,
     Rows,
     greedy,
     lower_allowance,
@@ -368,12 +369,13 @@ def _shift_direction(chain: Rows, solver: _LinearSolver, v: np.ndarray, p: np.nd
         steps = np.zeros(n)
         steps[q] = np.maximum(x, 1.0)
         candidate = _shifted(v, steps, shift, is_target, in_q)
-        fails = int(np.count_nonzero(_lower_check_fails(chain, candidate, in_q)))
+        response = greedy(chain, candidate)
+        fails = int(np.count_nonzero(_lower_check_fails(chain, candidate, in_q, response)))
         if best_fails < 0 or fails < best_fails:
             best_steps, best_fails = steps, fails
         if fails <= STEP_FAILS_LEFT * np.count_nonzero(in_q & (candidate > 0)):
             break  # the repair of certify_lower mends a few states cheaply (it re-checks only what changed)
-        p_next = greedy(chain, candidate).p
+        p_next = response.p
         if np.array_equal(p_next, p_w):
             break
         p_w = p_next
@@ -406,10 +408,11 @@ def _shifted(values: np.ndarray, steps: np.ndarray, eta: float, is_target: np.nd
     return out
 
 
-def _lower_check_fails(chain: Rows, v: np.ndarray, in_q: np.ndarray) -> np.ndarray:
-    """(n,) bool: the states of Q with v > 0 where the float-sound F_σ(v) ≥ v does not hold."""
+def _lower_check_fails(chain: Rows, v: np.ndarray, in_q: np.ndarray, response: Greedy) -> np.ndarray:
+    """(n,) bool: the states of Q with v > 0 where the float-sound F_σ(v) ≥ v does not hold (``response``:
+    nature's greedy response to v, whose breakpoints make the dual bound tight)."""
     live = in_q & (v > 0)
-    return live & (min_lower(chain, v, greedy(chain, v).lam) < v)
+    return live & (min_lower(chain, v, response.lam) < v)
 
 
 def certify_lower(chain: Rows, n: int, target: np.ndarray, ev: Evaluation) -> Certificate:
