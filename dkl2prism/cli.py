@@ -69,12 +69,23 @@ def build_parser() -> argparse.ArgumentParser:
     from dkl2prism import __version__
 
     p.add_argument("--version", action="version", version=f"dkl2prism {__version__}")
-    p.add_argument("--quiet", action="store_true", help="print only warnings, errors and the final table")
-    p.add_argument("--verbose", action="store_true", help="print details of every stage")
-    p.add_argument("--log", metavar="FILE", help="also write a log (with tracebacks of internal errors) to FILE")
+
+    def global_options(parser: argparse.ArgumentParser, default: object) -> None:
+        parser.add_argument("--quiet", action="store_true", default=default,
+                            help="print only warnings, errors and the final table")
+        parser.add_argument("--verbose", action="store_true", default=default, help="print details of every stage")
+        parser.add_argument("--log", metavar="FILE", default=default,
+                            help="also write a log (with tracebacks of internal errors) to FILE")
+
+    global_options(p, None)
+    p.set_defaults(quiet=False, verbose=False, log=None)
+    # the same options after the command (`dkl2prism export RUN --quiet`); SUPPRESS keeps what was given before it
+    common = argparse.ArgumentParser(add_help=False)
+    global_options(common, argparse.SUPPRESS)
     sub = p.add_subparsers(dest="command", required=True, metavar="COMMAND")
 
-    r = sub.add_parser("run", help="run a task end to end (learn, abstract, synthesise, refine, summarise)",
+    r = sub.add_parser("run", parents=[common],
+                       help="run a task end to end (learn, abstract, synthesise, refine, summarise)",
                        description="Run a task file end to end. Finished stages are cached in the output "
                                    "directory; re-running resumes from the last finished stage.")
     r.add_argument("spec", help="task file (TOML), e.g. specs/sys2d_phi2.toml")
@@ -85,7 +96,8 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--refine-count", type=int, metavar="K", help="cells split per refinement round")
     r.add_argument("--no-plots", action="store_true", help="skip the PNG plots")
 
-    a = sub.add_parser("accuracy", help="learning accuracy and calibration (the paper's Table II)",
+    a = sub.add_parser("accuracy", parents=[common],
+                       help="learning accuracy and calibration (the paper's Table II)",
                        description="Train models on the task's data and report max err_mu, max err_sigma, "
                                    "2-sigma coverage and z quantiles over test points, raw and calibrated.")
     a.add_argument("spec", help="task file (TOML)")
@@ -93,7 +105,8 @@ def build_parser() -> argparse.ArgumentParser:
     a.add_argument("--n-test", type=int, default=100_000, help="test points (default 100000)")
     a.add_argument("--json", metavar="FILE", help="write the results as JSON to FILE")
 
-    e = sub.add_parser("export", help="write a run's IMDP, product, strategy and properties for Storm and PRISM",
+    e = sub.add_parser("export", parents=[common],
+                       help="write a run's IMDP, product, strategy and properties for Storm and PRISM",
                        description="Export a finished run (its last refinement round) for Storm and PRISM: the "
                                    "IMDP (imdp.*), the product IMDP x DFA (product.*), the interval DTMC the "
                                    "strategy induces on it (induced.*), the strategy with its certified bounds "
@@ -109,7 +122,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="give every state of product.* as many choices as the state with the most (copies of "
                         "its last choice; values unchanged), for readers that need it, e.g. IntervalMDP.jl")
 
-    c = sub.add_parser("check", help="run the robust LTLf query with Storm on an existing IMDP file",
+    c = sub.add_parser("check", parents=[common],
+                       help="run the robust LTLf query with Storm on an existing IMDP file",
                        description="Read an IMDP (DRN with double-interval values, or a PRISM .tra with .lab and .sta "
                                    "beside it) whose state labels carry the formula's propositions; report the "
                                    "certified robust lower/upper satisfaction probabilities and the optimality gap. "
@@ -123,7 +137,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="below this a state counts as having no guarantee (default 1e-6); the bounds are certified")
     c.add_argument("--json", metavar="FILE", help="write per-state results as JSON")
 
-    v = sub.add_parser("validate", help="simulate the true system under the controller and compare with [p_lo, p_hi]",
+    v = sub.add_parser("validate", parents=[common],
+                       help="simulate the true system under the controller and compare with [p_lo, p_hi]",
                        description="Needs a simulator (a benchmark system): samples cells stratified over "
                                    "Q^yes/Q^no/Q^?, runs the controller from uniform initial states and tests the "
                                    "empirical success rate against the guaranteed bounds (Wilson interval).")

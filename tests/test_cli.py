@@ -618,3 +618,18 @@ def test_validate_is_refused_while_another_process_writes_the_run(capsys: pytest
         holder.wait()
     rc, _, _ = run_cli(capsys, "validate", run, "--cells", "4", "--runs", "10")  # the holder is gone
     assert rc == 0 and (run / "validation.json").is_file()
+
+
+def test_global_options_work_after_the_command_too(capsys: pytest.CaptureFixture[str], tmp_path: Path,
+                                                   finished_run: Path) -> None:
+    """`dkl2prism run ... --quiet --log FILE` means what `dkl2prism --quiet --log FILE run ...` does, and
+    --quiet with --verbose is refused in whichever places they are given."""
+    run = run_copy(finished_run, tmp_path)
+    log = tmp_path / "after.log"
+    rc, out, err = run_cli(capsys, "run", TINY, "--out", run, "--no-plots", "--quiet", "--log", log)
+    assert rc == 0 and err == "" and "Q^yes %" in out
+    assert "[learn] learning: cached" in log.read_text()
+    rc, _, err = run_cli(capsys, "--quiet", "run", TINY, "--out", run, "--verbose")
+    assert_bad_input(rc, err, r"--quiet and --verbose")
+    rc, _, err = run_cli(capsys, "export", run, "--format", "drn", "--to", tmp_path / "exp", "--quiet")
+    assert rc == 0 and err == "" and (tmp_path / "exp" / "product.drn").is_file()
