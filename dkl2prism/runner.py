@@ -14,6 +14,7 @@ import dataclasses
 import functools
 import hashlib
 import json
+import signal
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -214,6 +215,9 @@ def _all_rounds(task: Task, rd: Any, rep: Reporter, model: Any, partition: Parti
     return rounds
 
 
+_EXPORT_SIGNALS = {signal.SIGINT, signal.SIGTERM}  # blocked across the background export's fork (_Export.start)
+
+
 class _Export:
     """Writes the IMDP files (DRN, PRISM) of the final round.
 
@@ -231,12 +235,14 @@ class _Export:
         write_drn_and_prism(self.imdp, self.out / "imdp.drn", self.out / "imdp")
 
     def _write_in_child(self) -> None:
-        import signal
-
         # Ctrl-C or SIGTERM reach the whole process group: the child just ends (no traceback of its own);
-        # the parent handles the signal, stops it and removes what it left (stop)
+        # the parent handles the signal, stops it and removes what it left (stop). The signals were blocked
+        # across the fork (start): a Python handler inherited from the parent must never run here, or its
+        # exception would unwind the forked child into the parent's code (multiprocessing's bootstrap
+        # does not catch what is raised before the target runs).
         signal.signal(signal.SIGINT, signal.SIG_DFL)
         signal.signal(signal.SIGTERM, signal.SIG_DFL)
+        signal.pthread_sigmask(signal.SIG_UNBLOCK, _EXPORT_SIGNALS)
         self._write()
 
     def start(self, imdp: Any, background: bool = True) -> None:
@@ -246,7 +252,11 @@ class _Export:
         self.imdp = imdp
         if background and (os.cpu_count() or 1) > 1 and "fork" in mp.get_all_start_methods():
             self.proc = mp.get_context("fork").Process(target=self._write_in_child, name="dkl2prism-export")
-            self.proc.start()
+            blocked = signal.pthread_sigmask(signal.SIG_BLOCK, _EXPORT_SIGNALS)  # deferred here, not lost
+            try:
+                self.proc.start()
+            finally:
+                signal.pthread_sigmask(signal.SIG_SETMASK, blocked)
         else:
             self._write()
 
@@ -254,6 +264,9 @@ class _Export:
         if self.proc is not None and self.proc.is_alive():
             self.proc.terminate()  # its atomic writes leave at most a temporary file, removed below
             self.proc.join(5)
+            if self.proc.is_alive():
+                self.proc.kill()
+                self.proc.join()
         self.proc = None
         from dkl2prism.io.atomic import TMP_PREFIX
 

@@ -339,6 +339,34 @@ def test_nothing_is_written_after_an_interrupted_run_exits(capsys: pytest.Captur
     assert RunDir.open(out, allow_incomplete=True).stray_temporaries() == []
 
 
+def test_an_interrupt_right_after_the_export_fork_never_unwinds_the_child(capsys: pytest.CaptureFixture[str],
+                                                                         baseline: Path, tmp_path: Path,
+                                                                         monkeypatch: pytest.MonkeyPatch) -> None:
+    """The background export is forked just before synthesis; an interrupt there stops it at once (SIGTERM).
+    The child inherits main()'s SIGTERM handler, and if that handler ran in the child before the export
+    began, its exception escaped multiprocessing's bootstrap and the *child* went on running the caller's
+    code (in CI: a second pytest session). Signals are now blocked across the fork: never a second process."""
+    from dkl2prism import pipeline
+
+    def ctrl_c(*args: Any, **kwargs: Any) -> Any:
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(pipeline, "synthesize_round", ctrl_c)
+    me, escaped = os.getpid(), tmp_path / "escaped"
+    for i in range(10):
+        out = tmp_path / f"run{i}"
+        shutil.copytree(baseline, out)
+        for stage in ("imdp", "synthesis"):  # recompute the IMDP (the export is forked) and reach synthesis
+            shutil.rmtree(out / "stages" / stage)
+        rc = main(["--quiet", "run", str(TINY), "--out", str(out), "--no-plots"])
+        if os.getpid() != me:  # the escaped child: say so and end before it runs anything else
+            escaped.write_text(f"round {i}")
+            os._exit(3)
+        assert rc == EXIT_INTERRUPTED
+    assert not escaped.exists(), escaped.read_text()
+    assert "Traceback" not in capsys.readouterr().err
+
+
 def test_same_task_again_is_all_cached(capsys: pytest.CaptureFixture[str], baseline: Path, tmp_path: Path) -> None:
     out, log = rerun(capsys, baseline, tmp_path, TINY)
     assert "[learn] learning: cached" in log and "[transitions] transition intervals: cached" in log
