@@ -599,23 +599,14 @@ def test_validate_is_refused_while_another_process_writes_the_run(capsys: pytest
                                                                   finished_run: Path, tmp_path: Path) -> None:
     """validate writes validation.json and plots into the run: it takes the run directory's lock, so it
     stops at once (exit 2, the holder's PID) while a run or export holds it, and writes nothing."""
-    import subprocess
-    import sys
+    from lock_holder import lock_held_by_another_process
 
     run = run_copy(finished_run, tmp_path)
-    holder = subprocess.Popen(
-        [sys.executable, "-c", "import sys, time; from pathlib import Path; from dkl2prism.io.rundir import "
-         "lock_run_dir; lock_run_dir(Path(sys.argv[1])); print('locked', flush=True); time.sleep(60)", str(run)],
-        stdout=subprocess.PIPE, text=True)
-    try:
-        assert holder.stdout is not None and holder.stdout.readline().strip() == "locked"
+    with lock_held_by_another_process(run) as holder:
         before = files_under(run)
         rc, _, err = run_cli(capsys, "validate", run, "--cells", "4", "--runs", "10")
         assert_bad_input(rc, err, rf"is in use by process {holder.pid}; wait for it or choose another")
         assert files_under(run) == before
-    finally:
-        holder.kill()
-        holder.wait()
     rc, _, _ = run_cli(capsys, "validate", run, "--cells", "4", "--runs", "10")  # the holder is gone
     assert rc == 0 and (run / "validation.json").is_file()
 

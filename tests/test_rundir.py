@@ -289,29 +289,21 @@ def test_load_summary_without_summary(tmp_path: Path) -> None:
 
 
 def test_a_second_writer_is_refused_at_once_and_a_dead_holder_leaves_no_lock(tmp_path: Path) -> None:
-    import subprocess
-    import sys
     import time
+
+    from lock_holder import lock_held_by_another_process
 
     from dkl2prism.io.rundir import unlock_run_dir
 
     path = tmp_path / "run"
     finished_run(path)
     unlock_run_dir(path)  # this process is done writing
-    holder = subprocess.Popen(
-        [sys.executable, "-c", "import sys, time; from pathlib import Path; from dkl2prism.io.rundir import "
-         "lock_run_dir; lock_run_dir(Path(sys.argv[1])); print('locked', flush=True); time.sleep(60)", str(path)],
-        stdout=subprocess.PIPE, text=True)
-    try:
-        assert holder.stdout is not None and holder.stdout.readline().strip() == "locked"
+    with lock_held_by_another_process(path) as holder:
         t0 = time.monotonic()
         with pytest.raises(RunDirError, match=rf"is in use by process {holder.pid}; wait for it or choose another"):
             RunDir.create(path, CONFIG)
         assert time.monotonic() - t0 < 1.0  # at once, no waiting
         assert RunDir.open(path).is_complete  # readers take no lock, and the refused writer changed nothing
-    finally:
-        holder.kill()
-        holder.wait()
     RunDir.create(path, CONFIG)  # the kernel released the killed holder's lock
     unlock_run_dir(path)
 
