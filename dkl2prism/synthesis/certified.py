@@ -285,8 +285,9 @@ def evaluate(chain: Rows, n: int, target: np.ndarray, guess: np.ndarray | None =
         solver.retarget(chain)
     if not in_q.any():
         return Evaluation(base, greedy(chain, base).p, np.zeros(n), in_q, 0.0, 0, MIN_SHIFT), solver
-    v, p, residual, iterations = _nature_iteration(chain, solver, v, base, is_target, in_q, NATURE_TOLERANCE)
-    floor = _rounding_floor(chain, v, in_q)
+    v, p, residual, iterations, response = _nature_iteration(chain, solver, v, base, is_target, in_q,
+                                                             NATURE_TOLERANCE)
+    floor = _rounding_floor(chain, v, in_q, response.lam)
     shift = _shift(residual, floor)
     steps = _shift_direction(chain, solver, v, p, shift, is_target, in_q)
     slowest = float(np.max(steps[solver.q], initial=0.0))
@@ -296,7 +297,7 @@ def evaluate(chain: Rows, n: int, target: np.ndarray, guess: np.ndarray | None =
         # iteration goes on with polished solves (a fresh LU and iterative refinement where the rows allow
         # one) until its residual is that much smaller or rounding stops it; kept only if it is smaller.
         tight = max(POLISH_LOSS / (16.0 * slowest), 0.0)
-        v2, p2, r2, more = _nature_iteration(chain, solver, v, base, is_target, in_q, tight, polish=True)
+        v2, p2, r2, more, _ = _nature_iteration(chain, solver, v, base, is_target, in_q, tight, polish=True)
         iterations += more
         if r2 < residual:
             v, p, residual, shift = v2, p2, r2, _shift(r2, floor)
@@ -306,10 +307,11 @@ def evaluate(chain: Rows, n: int, target: np.ndarray, guess: np.ndarray | None =
 
 def _nature_iteration(chain: Rows, solver: _LinearSolver, v: np.ndarray, base: np.ndarray, is_target: np.ndarray,
                       in_q: np.ndarray, tolerance: float,
-                      polish: bool = False) -> tuple[np.ndarray, np.ndarray, float, int]:
+                      polish: bool = False) -> tuple[np.ndarray, np.ndarray, float, int, Greedy]:
     """Nature's policy iteration from ``v``: greedy response, solve, until the response moves no value by
     more than ``tolerance``, repeats, or stalls at the rounding level. Returns the values, the response p
-    they solve, the Bellman residual max |F(v) − v| on Q (what the certificate must absorb), the rounds."""
+    they solve, the Bellman residual max |F(v) − v| on Q (what the certificate must absorb), the rounds,
+    and nature's greedy response to the values returned."""
     n = v.shape[0]
     q = solver.q
     history: list[float] = []
@@ -324,7 +326,8 @@ def _nature_iteration(chain: Rows, solver: _LinearSolver, v: np.ndarray, base: n
             x = solver.polish(rhs, x)
         v = base.copy()
         v[q] = np.clip(np.nan_to_num(x, nan=0.0), 0.0, 1.0)
-        p_next = greedy(chain, v).p
+        response = greedy(chain, v)
+        p_next = response.p
         moved = float(np.max(np.abs(row_values(chain, p_next, v) - v)[in_q]))
         history.append(moved)
         # Exactly, nature's policy iteration lowers the values in every round and stops when its greedy
@@ -338,7 +341,7 @@ def _nature_iteration(chain: Rows, solver: _LinearSolver, v: np.ndarray, base: n
             break
         p = p_next
     residual = max(history[-1], float(np.max(np.abs(row_values(chain, p, v) - v)[in_q])))
-    return v, p, residual, iterations
+    return v, p, residual, iterations, response
 
 
 def _shift_direction(chain: Rows, solver: _LinearSolver, v: np.ndarray, p: np.ndarray, shift: float,
@@ -384,14 +387,14 @@ def _shift_direction(chain: Rows, solver: _LinearSolver, v: np.ndarray, p: np.nd
     return best_steps
 
 
-def _rounding_floor(chain: Rows, values: np.ndarray, in_q: np.ndarray) -> float:
+def _rounding_floor(chain: Rows, values: np.ndarray, in_q: np.ndarray, lam: np.ndarray) -> float:
     """The least useful η: twice the largest rounding allowance of :func:`~dkl2prism.synthesis.bellman.min_lower`
-    at the estimate over the rows of Q, plus a few units of rounding for forming v − η w. A margin below it
-    cannot pass the check; one much above it costs η w(s) of p̌ for nothing where w is large (slowly
-    absorbed states)."""
+    at the estimate (with nature's breakpoints ``lam`` there) over the rows of Q, plus a few units of
+    rounding for forming v − η w. A margin below it cannot pass the check; one much above it costs η w(s)
+    of p̌ for nothing where w is large (slowly absorbed states)."""
     if not in_q.any():
         return MIN_SHIFT
-    allowance = lower_allowance(chain, values, greedy(chain, values).lam)
+    allowance = lower_allowance(chain, values, lam)
     return float(2.0 * np.max(allowance[in_q]) + 8 * UNIT_ROUNDOFF)
 
 
@@ -427,9 +430,8 @@ def certify_lower(chain: Rows, n: int, target: np.ndarray, ev: Evaluation) -> Ce
     is_target = np.zeros(n, dtype=bool)
     is_target[target] = True
     eta = ev.shift
-    finite = np.isfinite(ev.steps)
-    v = _shifted(ev.values, np.where(finite, ev.steps, np.inf), eta, is_target, ev.in_q & finite)
-    v[~finite] = 0.0
+    finite = np.isfinite(ev.steps)  # (a state never absorbed gets no candidate: 0)
+    v = _shifted(ev.values, ev.steps, eta, is_target, ev.in_q & finite)
     margin = eta * np.where(finite, np.maximum(ev.steps, 1.0), 1.0)
     self_entry = chain.col == chain.entry_row  # one row per state: row s is state s
     moved = np.zeros(n, dtype=bool)
