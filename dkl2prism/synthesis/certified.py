@@ -440,7 +440,8 @@ def certify_lower(chain: Rows, n: int, target: np.ndarray, ev: Evaluation) -> Ce
     check = np.arange(n, dtype=np.int64)  # the states (= rows) to check: all, then those that see a change
     while True:
         rounds += 1
-        sub, entries = chain.subset(check)
+        # (a full check reads the chain itself: no copy of every row)
+        sub, entries = (chain, np.arange(chain.col.size)) if check.size == n else chain.subset(check)
         g = greedy(sub, v)
         bound = min_lower(sub, v, g.lam)
         failing = (ev.in_q[check] & (v[check] > 0)) & (bound < v[check])
