@@ -10,6 +10,7 @@ Run directory layout (all written atomically; ``manifest.json`` last):
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import functools
 import hashlib
@@ -505,7 +506,7 @@ def export_run(run_dir: Path, fmt: str, to: Path | None, pad_choices: bool = Fal
     from dkl2prism.export import export_product, load_bundle
     from dkl2prism.imdp.drn import read_drn, write_drn
     from dkl2prism.imdp.prism import write_prism
-    from dkl2prism.io.rundir import RunDir, lock_run_dir, unlock_run_dir
+    from dkl2prism.io.rundir import RunDir, run_dir_lock
 
     if fmt not in ("drn", "prism", "all", "imdp"):
         raise Dkl2PrismError(f"unknown export format {fmt!r}; choose drn, prism, all or imdp")
@@ -515,9 +516,8 @@ def export_run(run_dir: Path, fmt: str, to: Path | None, pad_choices: bool = Fal
         raise RunDirError(f"{run_dir} has no imdp.drn; re-run the task")
     dest = to or run_dir
     into_run = dest.resolve() == run_dir.resolve()
-    if into_run:  # writing into the run directory: not while a run writes it
-        lock_run_dir(run_dir)
-    try:
+    # writing into the run directory: not while a run writes it
+    with run_dir_lock(run_dir) if into_run else contextlib.nullcontext():
         imdp = read_drn(src)
         # the product is built and checked first: a missing or mismatching controller fails before any file
         # is written
@@ -534,9 +534,6 @@ def export_run(run_dir: Path, fmt: str, to: Path | None, pad_choices: bool = Fal
             written += export_product(bundle, dest, drn=fmt in ("drn", "all"), prism=fmt in ("prism", "all"),
                                       pad_choices=pad_choices)
         return written
-    finally:
-        if into_run:
-            unlock_run_dir(run_dir)
 
 
 def check_file(path: Path, formula: str | None, precision: float, json_out: Path | None) -> str:
