@@ -215,7 +215,8 @@ def _main_guarded(args: argparse.Namespace, rep: CliReporter, log: logging.Logge
 def _dispatch(args: argparse.Namespace, rep: CliReporter) -> int:
     if args.command == "run":
         from dkl2prism.config import load_task
-        from dkl2prism.runner import print_summary_table, run_task
+        from dkl2prism.runner import run_task
+        from dkl2prism.summary import summary_table
 
         task = load_task(args.spec)
         if args.model:
@@ -230,7 +231,7 @@ def _dispatch(args: argparse.Namespace, rep: CliReporter) -> int:
         args.out = str(out)  # where an internal error's traceback goes (crash.log in the run directory)
         _preflight(task)
         run = run_task(task, out, rep, plots=not args.no_plots)
-        _emit(rep, print_summary_table(run.summary))
+        _emit(rep, summary_table(run.summary))
         return 0
     if args.command == "accuracy":
         from dkl2prism.config import MODEL_KINDS, load_task
@@ -252,19 +253,19 @@ def _dispatch(args: argparse.Namespace, rep: CliReporter) -> int:
         results = run_accuracy(task, kinds, n_test=args.n_test, seed=task.seed)
         _emit(rep, format_accuracy_table(results))
         if args.json:
-            from dkl2prism.pipeline import write_json
+            from dkl2prism.io.atomic import write_json
 
             write_json(Path(args.json), results)
         return 0
     if args.command == "export":
-        from dkl2prism.runner import export_run
+        from dkl2prism.export.run import export_run
 
         for f in export_run(Path(args.run_dir), args.format, Path(args.to) if args.to else None,
                             pad_choices=args.pad_choices):
             rep.info(f"wrote {f}")
         return 0
     if args.command == "check":
-        from dkl2prism.runner import check_file
+        from dkl2prism.export.check import check_file
 
         _emit(rep, check_file(Path(args.file), args.formula, args.precision, Path(args.json) if args.json else None))
         return 0
@@ -291,11 +292,11 @@ def _preflight(task) -> None:  # noqa: ANN001
     """Read and check the task's data file before anything is written: bad data must leave no run directory."""
     if task.data.file is None:
         return
-    from dkl2prism import pipeline as pl
+    from dkl2prism.learning.stage import load_data
 
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")  # the run itself reads the data again and warns then
-        pl.load_data(task)
+        load_data(task)
 
 
 @dataclass

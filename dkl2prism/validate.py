@@ -75,9 +75,9 @@ def validate_run(run_dir: Path, cells: int, runs: int, horizon: int, seed: int, 
 
 
 def _validate(run: Any, run_dir: Path, cells: int, runs: int, horizon: int, seed: int, rep: Any) -> dict[str, Any]:
-    from dkl2prism.pipeline import write_json
+    from dkl2prism.io.atomic import write_json
 
-    task = run.task()  # the task the run was made with (task.toml and the system file kept in the run)
+    task = run.task  # the task the run was made with (task.toml and the system file kept in the run)
     if not task.system.has_simulator:
         raise Dkl2PrismError("validation needs a simulator (a benchmark system with known dynamics); this run was "
                              "built from a data file, so there is nothing to simulate")

@@ -188,7 +188,7 @@ def test_child_relaxation_fresh_crown_intersected_is_sound_and_tighter() -> None
     """Refinement's child relaxation: a fresh CROWN pass on the child with the output box it and the
     parent's lines imply. Sound at sampled points (lines and box), never wider than either part, and on
     small children clearly tighter than the parent's lines alone (their unstable-ReLU slack stays)."""
-    from dkl2prism.refine import child_relaxation
+    from dkl2prism.bounds.stage import child_relaxation
 
     rng = np.random.default_rng(11)
     net = random_net(12, [3, 64, 64, 3])
@@ -200,8 +200,7 @@ def test_child_relaxation_fresh_crown_intersected_is_sound_and_tighter() -> None
     c_lo = np.repeat(lo, 4, axis=0) + rng.uniform(0.0, 1.0 - w, (240, 3))
     c_hi = c_lo + w
     inherited = R.on_boxes(parent, c_lo, c_hi)
-    action = type("Action", (), {"network": net})()  # child_relaxation reads only .network
-    C = child_relaxation(R, action, parent, c_lo, c_hi)
+    C = child_relaxation(R, net, parent, c_lo, c_hi)
     assert check_sound(net, C, c_lo, c_hi, S=300, seed=13) == 0  # 240 x 300 x 3 pairs
     assert np.all(C.out_lo >= inherited.out_lo) and np.all(C.out_hi <= inherited.out_hi)
     fresh = relax_network(net, c_lo, c_hi)

@@ -216,7 +216,7 @@ def test_unsatisfiable_formula_is_a_warning_not_an_error(capsys: pytest.CaptureF
     assert rc == 0, err
     assert re.search(r"WARNING: LTLf formula .* is unsatisfiable", err)
     summary = json.loads((tmp_path / "out" / "summary.json").read_text())
-    assert summary["q_yes"] == 0.0 and summary["q_no"] == pytest.approx(1.0)  # trivially: no state satisfies it
+    assert summary["final"]["q_yes"] == 0.0 and summary["final"]["q_no"] == pytest.approx(1.0)  # trivially: no state satisfies it
 
 
 def test_valid_formula_is_a_warning_not_an_error(capsys: pytest.CaptureFixture[str], tmp_path: Path) -> None:
@@ -475,12 +475,12 @@ def test_validate_not_a_run_directory(capsys: pytest.CaptureFixture[str], tmp_pa
 def test_internal_error_is_one_line_with_the_traceback_in_the_run_log(
     capsys: pytest.CaptureFixture[str], tmp_path: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:
-    from dkl2prism import pipeline
+    from dkl2prism.learning import stage as learn_stage
 
     def broken(*args, **kwargs):  # noqa: ANN002, ANN003, ANN202
         raise RuntimeError("simulated bug in a stage")
 
-    monkeypatch.setattr(pipeline, "learn", broken)
+    monkeypatch.setattr(learn_stage, "learn", broken)
     out = tmp_path / "out"
     log = tmp_path / "session.log"
     rc, _, err = run_cli(capsys, "--log", log, "run", TINY, "--out", out, "--no-plots")
@@ -498,12 +498,12 @@ def test_internal_error_is_one_line_with_the_traceback_in_the_run_log(
 def test_internal_error_without_run_directory_goes_to_the_log(
     capsys: pytest.CaptureFixture[str], tmp_path: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:
-    import dkl2prism.runner
+    import dkl2prism.export.check
 
     def broken(*args, **kwargs):  # noqa: ANN002, ANN003, ANN202
         raise ValueError("bug while checking")
 
-    monkeypatch.setattr(dkl2prism.runner, "check_file", broken)
+    monkeypatch.setattr(dkl2prism.export.check, "check_file", broken)
     monkeypatch.chdir(tmp_path)
     rc, _, err = run_cli(capsys, "check", tmp_path / "m.drn", "--formula", "F(a)")
     assert rc == EXIT_INTERNAL and "Traceback" not in err and "please report it" in err

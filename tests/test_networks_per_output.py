@@ -28,7 +28,7 @@ from dkl2prism.learning.networks import (
     train_networks_per_output,
     with_linear_part,
 )
-from dkl2prism.pipeline import _network_record
+from dkl2prism.summary import network_record
 from dkl2prism.systems import load_system
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -127,7 +127,7 @@ def test_learning_stage_with_per_output_networks(tmp_path):
     # the run summary records how the network was built and its stored sizes
     raw = {"name": "t", "system": "sys2d", "formula": "F(a)", "regions": {"a": [[[1.0, 2.0], [1.0, 2.0]]]},
            "model": {"networks": "per_output", "linear_part": True, "hidden": [16, 16]}}
-    rec = _network_record(task_from_dict(raw, ROOT / "specs" / "t.toml"), m_lp)
+    rec = network_record(task_from_dict(raw, ROOT / "specs" / "t.toml"), m_lp)
     assert rec == {"sizes": [2, 34, 34, 2], "layout": "per_output", "linear_part": True, "hidden": [16, 16]}
     with pytest.raises(ConfigError, match="model.networks must be one of"):
         train_model(dataclasses.replace(cfg, networks="separate"), sys2d, d_a, d_pred, d_hold, seed=0)

@@ -27,7 +27,7 @@ from dkl2prism.strategy import NO_ACTION, StrategyTables
 FIXTURES = Path(__file__).resolve().parent / "fixtures"
 TINY = FIXTURES / "tiny.toml"
 TINY_DATA = FIXTURES / "tiny_data.toml"
-ROUND_FIELDS = ("cells", "states", "imdp_states", "actions", "transitions", "product_states", "q_yes", "q_no",
+ROUND_FIELDS = ("index", "cells", "states", "imdp_states", "actions", "transitions", "product_states", "q_yes", "q_no",
                 "q_maybe", "q_maybe_no_guarantee", "synthesis", "timings_s")
 ROUND_TIMINGS = ("relaxation", "posterior_bounds", "transitions", "product", "synthesis")
 IN_A = np.array([0.1, -0.2])  # region a = [-0.5, 0.5]²
@@ -64,8 +64,8 @@ class Refined:
 @pytest.fixture(scope="module")
 def refined(tmp_path_factory: pytest.TempPathFactory, task: Task) -> Refined:
     """The tiny task with one refinement round of (at most) 10 cells; refine_partition is wrapped to keep
-    the round it refined (for ``refine.scores``) and the plan it made."""
-    from dkl2prism import refine
+    the round it refined (for ``refinement.scores``) and the plan it made."""
+    from dkl2prism import refinement as refine
 
     seen: list[Any] = []
     plans: list[Any] = []
@@ -133,7 +133,14 @@ def assert_locates(P: Partition, n: int, seed: int) -> None:
 
 
 def test_run_writes_summary_with_all_fields(tiny_run: Path) -> None:
-    s = json.loads((tiny_run / "summary.json").read_text())
+    top = json.loads((tiny_run / "summary.json").read_text())
+    assert top["schema_version"] == 2 and top["task_file"] == "task.toml" and (tiny_run / top["task_file"]).is_file()
+    (s,) = top["rounds"]
+    assert s["index"] == 0 and set(s) == set(ROUND_FIELDS)
+    cal = top["calibration"]  # numbers, not prose
+    assert isinstance(cal["calibrated"], bool) and isinstance(cal["ok"], bool)
+    assert 0.0 <= cal["holdout_coverage_min"] <= 1.0 and cal["coverage_required"] == 0.93
+    assert np.asarray(cal["holdout_coverage"]).shape == (4, 2)
     for k in ("states", "actions", "transitions", "product_states", "q_yes", "q_no", "q_maybe", "cells"):
         assert k in s, k
     assert s["cells"] == 64 and s["actions"] == 4
@@ -142,14 +149,13 @@ def test_run_writes_summary_with_all_fields(tiny_run: Path) -> None:
         assert 0.0 <= s[q] <= 1.0
     assert abs(s["q_yes"] + s["q_no"] + s["q_maybe"] - 1.0) < 1e-9
     assert 0.0 <= s["q_maybe_no_guarantee"] <= s["q_maybe"]
-    for k in ("learn", "relaxation", "posterior_bounds", "transitions", "product", "synthesis", "total"):
+    for k in ROUND_TIMINGS:
         assert isinstance(s["timings_s"][k], (int, float)) and s["timings_s"][k] >= 0.0, k
     assert s["timings_s"]["relaxation"] == 0.0  # plain GP: no network to relax
-    assert s["timings_s"]["total"] >= s["timings_s"]["learn"]
-    assert s["model"] == "gp" and s["spec"] == "tiny" and s["seed"] == 0
-    assert s["network"] is None  # plain GP
-    assert s["refinements"] == []
-    assert s["final"] == {k: s[k] for k in ("cells", "states", "q_yes", "q_no", "q_maybe")}
+    assert top["timings_s"]["total"] >= top["timings_s"]["learn"] >= 0.0
+    assert top["model"] == "gp" and top["task"] == "tiny" and top["seed"] == 0
+    assert top["network"] is None  # plain GP
+    assert top["final"] == {"round": 0, **{k: s[k] for k in ("cells", "states", "q_yes", "q_no", "q_maybe")}}
     syn = s["synthesis"]  # issue 12: the engine's record, per round
     assert set(syn) >= {"method", "certified", "optimality_gap_max", "optimality_gap_mean", "strategy_iterations",
                         "storm_precision"}
@@ -163,13 +169,14 @@ def test_run_writes_imdp_files_and_plots(tiny_run: Path) -> None:
 
     for name in ("imdp.drn", "imdp.tra", "imdp.sta", "imdp.lab", "controller.npz", "manifest.json"):
         assert (tiny_run / name).is_file() and (tiny_run / name).stat().st_size > 0, name
-    s = json.loads((tiny_run / "summary.json").read_text())
+    top = json.loads((tiny_run / "summary.json").read_text())
+    (s,) = top["rounds"]
     imdp = read_drn(tiny_run / "imdp.drn")
     assert imdp.n_states == s["imdp_states"] and imdp.n_transitions == s["transitions"]
     assert imdp.n_cells == 64
     for name in ("p_lower.png", "q_map.png"):
         assert (tiny_run / name).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n", name
-    assert sorted(s["plots"]) == ["p_lower.png", "q_map.png"]
+    assert sorted(top["plots"]) == ["p_lower.png", "q_map.png"]
 
 
 # ---------------------------------------------------------------------------------------------------
@@ -186,12 +193,12 @@ def test_loaded_run_matches_its_files(run: Any, tiny_run: Path) -> None:
     assert np.all(np.isnan(t.p_hi[~ok]))
     assert np.all((0 <= t.p_lo[ok]) & (t.p_lo[ok] <= t.p_hi[ok]) & (t.p_hi[ok] <= 1))
     assert np.all(t.strategy[ok & ~(t.dfa_accepting | t.dfa_rejecting)[None, :]] >= 0)
-    assert run.task().name == "tiny"
+    assert run.task.name == "tiny" and run.task is run.task  # read once
 
 
 def test_cell_letters_follow_the_regions(run: Any, task: Task) -> None:
     """By hand: a cell's letter has the bit of a inside region a, of b inside b, none elsewhere."""
-    from dkl2prism.pipeline import make_dfa
+    from dkl2prism.synthesis.stage import make_dfa
 
     dfa = make_dfa(task)
     bit = {p: 1 << dfa.propositions.index(p) for p in ("a", "b")}
@@ -244,14 +251,14 @@ def test_bounds_are_the_cells_initial_product_state_entry(run: Any) -> None:
     t = run.tables
     P = t.partition
     for x in (IN_A, IN_B, IN_NEITHER, np.array([0.7, -1.3])):
-        lo, hi = run.bounds(x)
+        lo, hi = run.bound(x)
         assert isinstance(lo, float) and isinstance(hi, float)
         assert 0.0 <= lo <= hi <= 1.0
         c = int(P.locate(x[None])[0])
         s = int(t.dfa_delta[t.dfa_initial, t.cell_letter[c]])
         assert (lo, hi) == (float(t.p_lo[c, s]), float(t.p_hi[c, s]))
-    assert run.bounds(IN_A) == (1.0, 1.0)  # accepted on entry
-    assert run.bounds(IN_B) == (0.0, 0.0)  # rejected on entry
+    assert run.bound(IN_A) == (1.0, 1.0)  # accepted on entry
+    assert run.bound(IN_B) == (0.0, 0.0)  # rejected on entry
     # batch form agrees with the cell table
     rng = np.random.default_rng(3)
     xs = rng.uniform(P.state_space.lower, P.state_space.upper, size=(500, 2))
@@ -264,7 +271,7 @@ def test_bounds_are_the_cells_initial_product_state_entry(run: Any) -> None:
 def test_points_outside_x_and_act_before_reset_raise(run: Any) -> None:
     outside = np.array([2.5, 0.0])
     with pytest.raises(Dkl2PrismError, match="outside X"):
-        run.bounds(outside)
+        run.bound(outside)
     with pytest.raises(Dkl2PrismError, match="outside X"):
         run.bounds(np.array([[0.0, 0.0], [0.0, -2.0000001]]))
     ctrl = run.controller()
@@ -276,7 +283,11 @@ def test_points_outside_x_and_act_before_reset_raise(run: Any) -> None:
     with pytest.raises(Dkl2PrismError, match="outside X"):
         ctrl.act(outside)
     with pytest.raises(Dkl2PrismError, match="coordinates"):
-        run.bounds(np.zeros(3))
+        run.bound(np.zeros(3))
+    with pytest.raises(Dkl2PrismError, match="for one point use bound"):
+        run.bounds(IN_A)
+    with pytest.raises(Dkl2PrismError, match="for many use bounds"):
+        run.bound(np.zeros((2, 2)))
 
 
 def test_act_batch_agrees_with_repeated_act(run: Any) -> None:
@@ -330,11 +341,10 @@ def test_an_accepted_run_stays_accepted(run: Any) -> None:
 
 
 def test_refinement_round_summary(refined: Refined) -> None:
-    s = refined.summary
-    assert len(s["refinements"]) == 1
-    r = s["refinements"][0]
-    initial = {k: s[k] for k in ROUND_FIELDS}
-    assert set(r) == set(initial)
+    top = refined.summary
+    s, r = top["rounds"]
+    assert (s["index"], r["index"]) == (0, 1)
+    assert set(r) == set(s) == set(ROUND_FIELDS)
     assert set(ROUND_TIMINGS) <= set(r["timings_s"])
     assert all(v >= 0 for v in r["timings_s"].values())
     (plan,) = refined.plans
@@ -342,7 +352,7 @@ def test_refinement_round_summary(refined: Refined) -> None:
     assert 0 < n_split <= 10
     assert r["cells"] == 64 + n_split == refined.tables.partition.n_cells
     assert abs(r["q_yes"] + r["q_no"] + r["q_maybe"] - 1.0) < 1e-9
-    assert s["final"] == {k: r[k] for k in ("cells", "states", "q_yes", "q_no", "q_maybe")}
+    assert top["final"] == {"round": 1, **{k: r[k] for k in ("cells", "states", "q_yes", "q_no", "q_maybe")}}
     assert s["cells"] == 64
     # Q^? may grow in principle (the strategy changes with the abstraction; p̂ is the fixed strategy's);
     # only record it here, the assertions above and below are the structural/soundness ones.
@@ -350,7 +360,7 @@ def test_refinement_round_summary(refined: Refined) -> None:
 
 
 def test_refinement_splits_only_undecided_cells(refined: Refined, task: Task) -> None:
-    from dkl2prism.refine import scores
+    from dkl2prism.refinement import scores
 
     (round0,) = refined.rounds_seen
     (plan,) = refined.plans

@@ -5,7 +5,7 @@ from types import SimpleNamespace
 import numpy as np
 
 from dkl2prism.partition import grid_partition
-from dkl2prism.refine import choose_split_dims, value_change
+from dkl2prism.refinement import choose_split_dims, value_change
 from dkl2prism.systems import Box
 
 
@@ -69,7 +69,7 @@ def _imdp(rows: list[tuple[int, list[tuple[int, float, float]]]], n_cells: int) 
 
 
 def test_locally_decidable_hand_checked() -> None:
-    from dkl2prism.refine import beta_scores, locally_decidable
+    from dkl2prism.refinement import beta_scores, locally_decidable
 
     # cell 0 yes, cell 1 no, cells 2..4 undecided; threshold 0.9
     p_lo = np.array([0.95, 0.0, 0.3, 0.3, 0.3])

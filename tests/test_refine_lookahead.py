@@ -12,17 +12,9 @@ import pytest
 from scipy.optimize import linprog
 
 from dkl2prism.partition import grid_partition
-from dkl2prism.refine import (
-    ChildModel,
-    _resolve,
-    decided_neighbour_share,
-    halves,
-    one_step_values,
-    priority,
-    refine_partition,
-    scores,
-    split_outlook,
-)
+from dkl2prism.refinement import ChildModel, one_step_values, priority, refine_partition, scores, split_outlook
+from dkl2prism.refinement.lookahead import _resolve, halves
+from dkl2prism.refinement.ranking import decided_neighbour_share
 from dkl2prism.systems import Box
 
 TINY = Path(__file__).resolve().parent / "fixtures" / "tiny.toml"
@@ -138,23 +130,26 @@ def test_refine_partition_prefers_large_close_cells_and_respects_count() -> None
 @pytest.fixture(scope="module")
 def tiny() -> tuple[Any, Any, Any]:
     """Round 0 of the tiny fixture task, with its model and task."""
-    from dkl2prism import pipeline as pl
+    from dkl2prism.abstraction.stage import abstract
+    from dkl2prism.bounds.stage import posterior_on_boxes
     from dkl2prism.config import load_task
     from dkl2prism.data import split_for_task
     from dkl2prism.learning import train_model
+    from dkl2prism.learning.stage import load_data
     from dkl2prism.partition import grid_partition as grid
-    from dkl2prism.report import Reporter
+    from dkl2prism.rounds import Round, RoundPlan
+    from dkl2prism.synthesis.stage import make_dfa, strategy_tables, synthesize_round
 
     task = load_task(TINY)
-    data = pl.load_data(task)
+    data = load_data(task)
     parts = split_for_task(data, task.data.n_per_action, task.data.n_pred, task.data.n_holdout, task.seed)
     model = train_model(task.model, task.system, *parts, task.seed)
     P = grid(task.system.state_space, task.grid_step, task.regions)
-    cb = pl.bound_posteriors(model, P, None)
-    imdp = pl.abstract(task, P, cb, Reporter(quiet=True))
-    dfa = pl.make_dfa(task)
-    tables, _, _ = pl.synthesize_round(task, P, imdp, dfa, Reporter(quiet=True))
-    round0 = pl.Round(0, P, cb, None, imdp, tables, {})
+    cb = posterior_on_boxes(model, P.lower, P.upper, None)
+    imdp = abstract(task, P, cb)
+    dfa = make_dfa(task)
+    tables = strategy_tables(task, P, dfa, synthesize_round(task, imdp, dfa))
+    round0 = Round(0, RoundPlan.initial(P), cb, None, imdp, tables, {})
     return task, model, round0
 
 

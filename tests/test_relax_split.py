@@ -157,7 +157,7 @@ def test_bad_pieces_raise_config_errors() -> None:
 
 
 def test_child_relaxation_with_pieces_is_sound_and_tighter() -> None:
-    from dkl2prism.refine import child_relaxation
+    from dkl2prism.bounds.stage import child_relaxation
 
     rng = np.random.default_rng(8)
     net = random_net(9, [3, 64, 64, 3])
@@ -167,9 +167,8 @@ def test_child_relaxation_with_pieces_is_sound_and_tighter() -> None:
     mid = 0.5 * (lo + hi)
     c_lo, c_hi = np.repeat(lo, 2, axis=0), np.repeat(hi, 2, axis=0)
     c_hi[0::2, 1], c_lo[1::2, 1] = mid[:, 1], mid[:, 1]  # halves along x2
-    action = type("Action", (), {"network": net})()
-    plain = child_relaxation(R, action, parent, c_lo, c_hi)
-    split = child_relaxation(R, action, parent, c_lo, c_hi, (1, 2, 2))
+    plain = child_relaxation(R, net, parent, c_lo, c_hi)
+    split = child_relaxation(R, net, parent, c_lo, c_hi, (1, 2, 2))
     assert outside(net, split, sample_points(c_lo, c_hi, [1, 2, 2], S=200, seed=3)) == 0
     assert np.all(split.out_lo >= plain.out_lo) and np.all(split.out_hi <= plain.out_hi)
     assert np.mean(split.out_hi - split.out_lo) < np.mean(plain.out_hi - plain.out_lo)

@@ -164,7 +164,7 @@ def test_same_seed_gives_bit_identical_outputs(baseline: Path, tmp_path: Path) -
     run_to_end(out, PYTHONHASHSEED="2")
     assert_same_result(baseline, out)
     summary = json.loads((out / "summary.json").read_text())
-    assert summary["cells"] == 64 and summary["seed"] == 0
+    assert summary["rounds"][0]["cells"] == 64 and summary["seed"] == 0
 
 
 # ---------------------------------------------------------------------------------------------------
@@ -179,8 +179,9 @@ def test_sigint_mid_stage_exits_130_and_resumes_to_the_same_result(baseline: Pat
     assert last == "interrupted: finished stages are kept; run the same command again to resume"
     assert "Traceback" not in err
     assert_incomplete(out)
-    assert list((out / "stages" / "learn").glob("*.json")) and list((out / "stages" / "posterior").glob("*.json"))
-    assert not (out / "stages" / "imdp").exists()
+    assert list((out / "stages" / "learn").glob("*.json"))
+    assert list((out / "stages" / "posterior_bounds").glob("*.json"))
+    assert not (out / "stages" / "transitions").exists()
 
     log = run_to_end(out)
     assert "[learn] learning: cached" in log
@@ -306,13 +307,13 @@ def rerun(capsys: pytest.CaptureFixture[str], baseline: Path, tmp_path: Path, ta
     out = tmp_path / "run"
     shutil.copytree(baseline, out)
     if monkeypatch is not None:
-        from dkl2prism import pipeline
+        from dkl2prism.synthesis import stage as synthesis_stage
 
         def ctrl_c(*args: Any, **kwargs: Any) -> Any:
             print("[synthesis] Storm robust synthesis (stopped by the test)", file=sys.stderr)
             raise KeyboardInterrupt
 
-        monkeypatch.setattr(pipeline, "synthesize_round", ctrl_c)
+        monkeypatch.setattr(synthesis_stage, "synthesize_round", ctrl_c)
     rc = main(["run", str(task), "--out", str(out), "--no-plots"])
     _, err = capsys.readouterr()
     assert rc == (0 if monkeypatch is None else EXIT_INTERRUPTED), err
@@ -324,12 +325,12 @@ def rerun(capsys: pytest.CaptureFixture[str], baseline: Path, tmp_path: Path, ta
 
 def test_nothing_is_written_after_an_interrupted_run_exits(capsys: pytest.CaptureFixture[str], tmp_path: Path,
                                                            monkeypatch: pytest.MonkeyPatch) -> None:
-    from dkl2prism import pipeline
+    from dkl2prism.synthesis import stage as synthesis_stage
 
     def ctrl_c(*args: Any, **kwargs: Any) -> Any:
         raise KeyboardInterrupt
 
-    monkeypatch.setattr(pipeline, "synthesize_round", ctrl_c)
+    monkeypatch.setattr(synthesis_stage, "synthesize_round", ctrl_c)
     out = tmp_path / "run"
     assert main(["run", str(TINY), "--out", str(out), "--no-plots"]) == EXIT_INTERRUPTED
     at_exit = {p.relative_to(out).as_posix(): p.stat().st_mtime_ns for p in out.rglob("*") if p.is_file()}
@@ -346,17 +347,17 @@ def test_an_interrupt_right_after_the_export_fork_never_unwinds_the_child(capsys
     The child inherits main()'s SIGTERM handler, and if that handler ran in the child before the export
     began, its exception escaped multiprocessing's bootstrap and the *child* went on running the caller's
     code (in CI: a second pytest session). Signals are now blocked across the fork: never a second process."""
-    from dkl2prism import pipeline
+    from dkl2prism.synthesis import stage as synthesis_stage
 
     def ctrl_c(*args: Any, **kwargs: Any) -> Any:
         raise KeyboardInterrupt
 
-    monkeypatch.setattr(pipeline, "synthesize_round", ctrl_c)
+    monkeypatch.setattr(synthesis_stage, "synthesize_round", ctrl_c)
     me, escaped = os.getpid(), tmp_path / "escaped"
     for i in range(10):
         out = tmp_path / f"run{i}"
         shutil.copytree(baseline, out)
-        for stage in ("imdp", "synthesis"):  # recompute the IMDP (the export is forked) and reach synthesis
+        for stage in ("transitions", "synthesis"):  # recompute the IMDP (the export is forked) and reach synthesis
             shutil.rmtree(out / "stages" / stage)
         rc = main(["--quiet", "run", str(TINY), "--out", str(out), "--no-plots"])
         if os.getpid() != me:  # the escaped child: say so and end before it runs anything else
@@ -455,12 +456,12 @@ def test_moving_a_region_relabels_the_imdp(capsys: pytest.CaptureFixture[str], b
 def test_changing_noise_variance_retrains(capsys: pytest.CaptureFixture[str], tmp_path: Path,
                                           monkeypatch: pytest.MonkeyPatch) -> None:
     """Calibration uses the noise variance: a task given by numbers with another noise_var must retrain."""
-    from dkl2prism import pipeline
+    from dkl2prism.synthesis import stage as synthesis_stage
 
     def ctrl_c(*args: Any, **kwargs: Any) -> Any:
         raise KeyboardInterrupt
 
-    monkeypatch.setattr(pipeline, "synthesize_round", ctrl_c)
+    monkeypatch.setattr(synthesis_stage, "synthesize_round", ctrl_c)
     shutil.copy(FIXTURES / "tiny_data.csv", tmp_path)
     first = tmp_path / "task.toml"
     shutil.copy(FIXTURES / "tiny_data.toml", first)
@@ -476,12 +477,12 @@ def test_changing_noise_variance_retrains(capsys: pytest.CaptureFixture[str], tm
 def test_switching_back_to_earlier_model_settings_loads_the_right_model(
     capsys: pytest.CaptureFixture[str], baseline: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:
-    from dkl2prism import pipeline
+    from dkl2prism.synthesis import stage as synthesis_stage
 
     def ctrl_c(*args: Any, **kwargs: Any) -> Any:
         raise KeyboardInterrupt
 
-    monkeypatch.setattr(pipeline, "synthesize_round", ctrl_c)
+    monkeypatch.setattr(synthesis_stage, "synthesize_round", ctrl_c)
     other_model = variant(tmp_path, "gp_steps = 30", "gp_steps = 20")
     finer = tmp_path / "finer.toml"  # the baseline's model settings, on a finer grid (new posterior bounds)
     finer.write_text(TINY.read_text().replace("grid_step = [0.5, 0.5]", "grid_step = [0.5, 0.25]"))
@@ -490,11 +491,12 @@ def test_switching_back_to_earlier_model_settings_loads_the_right_model(
     for task, out in ((other_model, reused), (finer, reused), (finer, fresh)):
         assert main(["run", str(task), "--out", str(out), "--no-plots"]) == EXIT_INTERRUPTED
     capsys.readouterr()
-    for stage in ("learn", "posterior"):
+    for stage in ("learn", "posterior_bounds"):
         keys = {p.name for p in (fresh / "stages" / stage).glob("*.npz")}
         assert keys <= {p.name for p in (reused / "stages" / stage).glob("*.npz")}
-    (key,) = [p.name for p in (fresh / "stages" / "posterior").glob("*.npz")]
-    with np.load(reused / "stages" / "posterior" / key) as a, np.load(fresh / "stages" / "posterior" / key) as b:
+    (key,) = [p.name for p in (fresh / "stages" / "posterior_bounds").glob("*.npz")]
+    posterior = Path("stages") / "posterior_bounds" / key
+    with np.load(reused / posterior) as a, np.load(fresh / posterior) as b:
         for name in b.files:
             assert np.array_equal(a[name], b[name]), f"posterior bounds {name} come from another model"
 
@@ -504,11 +506,11 @@ def test_other_code_for_a_stage_recomputes_it(capsys: pytest.CaptureFixture[str]
     """A run directory made by other code (here: another kernel-bound module) recomputes that stage instead of
     reusing its old results; the stages before it stay cached, and so does the IMDP when the new bounds are
     the same numbers (its key hashes them)."""
-    from dkl2prism import runner
+    from dkl2prism.bounds import stage as bounds_stage
 
-    real = runner._code_digest
-    monkeypatch.setattr(runner, "_code_digest",
-                        lambda *parts: real(*parts) + ("-other" if "bounds/kernel.py" in parts else ""))
+    real = bounds_stage.code_digest
+    monkeypatch.setattr(bounds_stage, "code_digest",
+                        lambda *parts: real(*parts) + ("-other" if "bounds" in parts else ""))
     out, log = rerun(capsys, baseline, tmp_path, TINY)
     assert "[learn] learning: cached" in log
     assert "[posterior_bounds] posterior mean/variance bounds: cached" not in log
@@ -518,12 +520,14 @@ def test_other_code_for_a_stage_recomputes_it(capsys: pytest.CaptureFixture[str]
 
 
 def test_code_digest_follows_the_source() -> None:
-    from dkl2prism import runner
+    from dkl2prism.stage import code_digest
 
-    a = runner._code_digest("bounds/kernel.py")
-    assert a == runner._code_digest("bounds/kernel.py") and len(a) == 16
-    assert a != runner._code_digest("bounds/crown.py")
-    assert runner._code_digest("synthesis") != runner._code_digest("spec")  # folders: every .py file in them
+    a = code_digest("bounds/stage.py")
+    assert a == code_digest("bounds/stage.py") and len(a) == 16
+    assert a != code_digest("bounds/crown.py")
+    assert code_digest("synthesis") != code_digest("spec")  # folders: every .py file in them
+    with pytest.raises(ValueError, match="does not exist"):
+        code_digest("bounds/no_such_module.py")  # a renamed module must not silently drop out of a key
 
 
 def test_the_learn_key_covers_the_system_file_and_a_pretrained_model(tmp_path):
@@ -532,7 +536,9 @@ def test_the_learn_key_covers_the_system_file_and_a_pretrained_model(tmp_path):
     import shutil
 
     from dkl2prism.config import load_task
-    from dkl2prism.runner import _learn_key
+    from dkl2prism.learning.stage import LearnStage
+
+    _learn_key = LearnStage().key
 
     root = Path(__file__).resolve().parents[1]
     (tmp_path / "models").mkdir()
@@ -562,7 +568,7 @@ def test_a_damaged_stage_file_is_recomputed_to_the_same_result(baseline: Path, t
     ResourceWarning), and the run ends with the same IMDP bytes."""
     out = tmp_path / "run"
     shutil.copytree(baseline, out)
-    victim = sorted((out / "stages" / "posterior").glob("*.npz"))[0]
+    victim = sorted((out / "stages" / "posterior_bounds").glob("*.npz"))[0]
     victim.write_bytes(victim.read_bytes()[:100])
     err = run_to_end(out, PYTHONHASHSEED="1", PYTHONWARNINGS="always::ResourceWarning")
     assert err.count("recomputing the stage") == 1, err

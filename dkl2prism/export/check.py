@@ -58,7 +58,7 @@ def product_metadata(path: Path) -> dict[str, str] | None:
 def check_product(path: Path, meta: dict[str, str], formula: str | None, json_out: Path | None) -> str:
     from dkl2prism.export.strategy import read_strategy_csv
     from dkl2prism.imdp.drn import read_drn
-    from dkl2prism.pipeline import write_json
+    from dkl2prism.io.atomic import write_json
 
     try:
         version = int(meta.get("dkl2prism-product", ""))
@@ -174,3 +174,47 @@ def estimated_values(chain: Any, product: Product, guess: np.ndarray) -> tuple[n
     ev_accept, _ = evaluate(chain, n, np.array([product.accept]), guess)
     ev_fail, _ = evaluate(chain, n, np.sort(product.fail_states), 1.0 - ev_accept.values)
     return ev_accept.values, 1.0 - ev_fail.values
+
+
+def check_file(path: Path, formula: str | None, precision: float, json_out: Path | None) -> str:
+    """Robust LTLf query with Storm on someone else's IMDP file; on a product exported by ``dkl2prism export``
+    (product.drn), the strategy's bounds re-certified against the strategy.csv beside it."""
+    from dkl2prism.io.atomic import write_json
+    from dkl2prism.synthesis import check_imdp
+
+    if not path.is_file():
+        raise Dkl2PrismError(f"{path} does not exist")
+    meta = product_metadata(path) if path.suffix == ".drn" else None
+    if meta is not None:
+        return check_product(path, meta, formula, json_out)
+    if formula is None:
+        raise Dkl2PrismError(f"{path} is not a product exported by dkl2prism: give the formula with --formula")
+    if path.suffix == ".drn":
+        from dkl2prism.imdp.drn import read_drn
+
+        imdp = read_drn(path)
+    elif path.suffix in (".tra", ".lab", ".sta"):
+        from dkl2prism.imdp.prism import read_prism
+
+        imdp = read_prism(path.with_suffix(""))
+    else:
+        raise Dkl2PrismError(f"{path}: unknown IMDP file type '{path.suffix}'; give a .drn or .tra file")
+    res = check_imdp(imdp, formula, precision=precision)
+    lo, hi, star = np.asarray(res.cell_p_lo), np.asarray(res.cell_p_hi), np.asarray(res.cell_p_star)
+    record = res.record()
+    if record["certified"]:
+        cert = (f"synthesis: {record['method']}; optimality gap p* - p_lo max {record['optimality_gap_max']:.2e}, "
+                f"mean {record['optimality_gap_mean']:.2e}; {record['strategy_iterations']} strategy iteration(s), "
+                f"Storm precision {record['storm_precision']:g}")
+    else:
+        cert = f"synthesis NOT certified: {record['method']}"
+    lines = [f"{path}: {imdp.n_states} states, {imdp.n_rows} choices, {imdp.n_transitions} transitions",
+             f"formula {formula}: over the {len(lo)} non-special states p_lo in [{np.nanmin(lo):.6f}, "
+             f"{np.nanmax(lo):.6f}], p_hi in [{np.nanmin(hi):.6f}, {np.nanmax(hi):.6f}]", cert]
+    if imdp.n_states <= 20:
+        for s in range(len(lo)):
+            lines.append(f"  state {s}: [{lo[s]:.6f}, {hi[s]:.6f}], p* {star[s]:.6f}")
+    if json_out is not None:
+        write_json(json_out, {"p_lo": lo, "p_hi": hi, "p_star": star, "action": np.asarray(res.cell_action),
+                                 "synthesis": record})
+    return "\n".join(lines)

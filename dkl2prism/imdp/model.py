@@ -129,3 +129,31 @@ class IMDP:
         a = int(self.row_action[r]) if r < len(self.row_action) else SINK_ACTION
         name = self.action_name(a) if (a == SINK_ACTION or 0 <= a < len(self.action_names)) else str(a)
         return f"row (state {s}, action {name})"
+
+    # -- the run directory's stage cache ----------------------------------------------------------
+    ARRAY_FIELDS = ("row_group", "row_action", "row_ptr", "col", "lo", "hi")
+
+    def to_arrays(self) -> tuple[dict[str, np.ndarray], dict[str, object]]:
+        """The IMDP as named arrays plus JSON metadata (:meth:`from_arrays` reads them back)."""
+        arrays = {name: getattr(self, name) for name in self.ARRAY_FIELDS}
+        for i, lab in enumerate(self.labels):
+            arrays[f"label_{i}"] = lab
+        if self.cell_lower is not None and self.cell_upper is not None:
+            arrays["cell_lower"], arrays["cell_upper"] = self.cell_lower, self.cell_upper
+        meta = {"n_states": self.n_states, "action_names": list(self.action_names),
+                "propositions": list(self.propositions), "n_cells": self.n_cells,
+                "special_states": dict(self.special_states)}
+        return arrays, meta
+
+    @classmethod
+    def from_arrays(cls, arrays: dict[str, np.ndarray], meta: dict) -> IMDP:  # type: ignore[type-arg]
+        """The IMDP :meth:`to_arrays` wrote, checked again by the constructor."""
+        props = tuple(meta["propositions"])
+        return cls(
+            n_states=int(meta["n_states"]), action_names=tuple(meta["action_names"]),
+            row_group=arrays["row_group"], row_action=arrays["row_action"], row_ptr=arrays["row_ptr"],
+            col=arrays["col"], lo=arrays["lo"], hi=arrays["hi"],
+            propositions=props, labels=tuple(arrays[f"label_{i}"] for i in range(len(props))),
+            n_cells=int(meta["n_cells"]), special_states={k: int(v) for k, v in meta["special_states"].items()},
+            cell_lower=arrays.get("cell_lower"), cell_upper=arrays.get("cell_upper"),
+        )

@@ -89,3 +89,25 @@ def atomic_write_bytes(path: str | os.PathLike[str], data: bytes) -> None:
 def atomic_write_text(path: str | os.PathLike[str], text: str, encoding: str = "utf-8") -> None:
     """Write ``text`` to ``path`` atomically (UTF-8, ``\\n`` line ends on every platform)."""
     atomic_write_bytes(path, text.encode(encoding))
+
+
+def write_json(path: str | os.PathLike[str], obj: object) -> None:
+    """``obj`` as indented JSON, written atomically; numpy scalars and arrays become numbers and lists, NaN
+    and infinity are written as JSON's usual NaN / Infinity (Python's json reads them back)."""
+    import json
+
+    atomic_write_text(path, json.dumps(obj, indent=2, sort_keys=False, allow_nan=True, default=_json_default) + "\n")
+
+
+def _json_default(o: object) -> object:
+    import numpy as np
+
+    if isinstance(o, np.integer):
+        return int(o)
+    if isinstance(o, np.floating):
+        return float(o)
+    if isinstance(o, np.bool_):
+        return bool(o)
+    if isinstance(o, np.ndarray):
+        return o.tolist()
+    raise TypeError(f"not JSON serialisable: {type(o).__name__}")

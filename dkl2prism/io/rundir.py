@@ -44,7 +44,7 @@ from typing import Any
 import numpy as np
 
 from dkl2prism.errors import RunDirError
-from dkl2prism.io.atomic import TMP_PREFIX, atomic_path, atomic_write_bytes, atomic_write_text
+from dkl2prism.io.atomic import TMP_PREFIX, atomic_path, atomic_write_bytes, atomic_write_text, write_json
 
 RUN_FORMAT_VERSION = 1
 MANIFEST = "manifest.json"
@@ -199,10 +199,6 @@ def _now() -> str:
     return _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds")
 
 
-def _json_text(obj: Any) -> str:
-    return json.dumps(obj, indent=2, sort_keys=False, allow_nan=True) + "\n"
-
-
 # ---------------------------------------------------------------------------------------------------
 # The run directory
 # ---------------------------------------------------------------------------------------------------
@@ -323,7 +319,9 @@ class RunDir:
         return full
 
     def write_json(self, name: str, obj: Any) -> Path:
-        return self.write_text(name, _json_text(obj))
+        full = self.path_for(name)
+        write_json(full, obj)
+        return full
 
     # -- stage cache ----------------------------------------------------------------------------
     def _stage_paths(self, name: str, key: str) -> tuple[Path, Path]:
@@ -373,7 +371,7 @@ class RunDir:
                 digest = hashlib.file_digest(f, "sha256").hexdigest()
         record = {"name": name, "key": key, "files": [self._rel(npz), self._rel(js)],
                   "arrays": sorted(arrays), "sha256": digest, "saved": _now()}
-        atomic_write_text(js, _json_text({"stage": record, "meta": dict(meta)}))
+        write_json(js, {"stage": record, "meta": dict(meta)})
         self._stages[name] = {k: record[k] for k in ("name", "key", "files")}
 
     def load_stage(self, name: str, key: str) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
@@ -463,7 +461,7 @@ class RunDir:
             "files": list(self._files),
             "file_bytes": {f: (self.path / f).stat().st_size for f in self._files},
         }
-        atomic_write_text(self.path / MANIFEST, _json_text(manifest))
+        write_json(self.path / MANIFEST, manifest)
         self.manifest = manifest
         return manifest
 

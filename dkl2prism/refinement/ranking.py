@@ -60,33 +60,19 @@ undecided cell), against ≈ 1 s without it.
 Which cells are split, and how, only changes the refined partition that is built; soundness does not
 depend on it. Children get a fresh CROWN pass intersected with their parent's linear relaxation
 evaluated on the child box (a linear bound valid on a box is valid on every sub-box; the parent's alone
-keeps a floor, see :func:`child_relaxation`). Posterior bounds are recomputed only
+keeps a floor, see bounds/stage.py: child_relaxation). Posterior bounds are recomputed only
 for the new cells; kept cells keep theirs. Children keep the parent's label, so the partition stays
 region-respecting.
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
 
-from dkl2prism.partition import Partition
-
-
-@dataclass(frozen=True)
-class RefinementPlan:
-    partition: Partition  # the refined partition (kept cells first, then the children)
-    parent: np.ndarray  # (n_cells_new,) index of each new cell's cell in the previous partition
-    split_cells: np.ndarray  # cells of the previous partition that were split
-    split_dims: np.ndarray
-    n_kept: int
-    n_predicted: int = 0  # split cells whose look-ahead decides some of their volume (0 without a look-ahead)
-
-    @property
-    def n_new(self) -> int:
-        return self.partition.n_cells - self.n_kept
+from dkl2prism.refinement.lookahead import ChildModel, split_outlook
+from dkl2prism.rounds import RoundPlan
 
 
 def beta_scores(round_: Any, threshold: float) -> np.ndarray:
@@ -195,173 +181,6 @@ def relaxation_split_dims(round_: Any, cells: np.ndarray) -> np.ndarray:
     return np.argmin(cost, axis=1)
 
 
-def child_relaxation(parent_relax: Any, ap: Any, parent: np.ndarray, lo: np.ndarray, hi: np.ndarray,
-                     pieces: tuple[int, ...] | None = None) -> Any:
-    """The relaxation of ``ap``'s network on the child boxes [lo, hi] inside cells ``parent``: a fresh CROWN
-    pass on the children, its output box intersected with the parent's lines over the child (both hold).
-
-    Why not the parent's lines alone: they carry the slack of the parent's unstable ReLUs, which does not
-    shrink with the child (Dubins S-DKL, x1 output on an eighth of a cell: 0.055 wide from the parent's
-    lines, 0.020 fresh, 0.017 sampled). CROWN on 18,400 children takes about a second per action.
-
-    ``pieces`` (the task's abstraction.relax_split): the fresh pass bounds the child's output box on that
-    many sub-boxes per dimension too (relax_network_split), the same counts as for a whole cell. Measured on
-    sys5d (400 cells relaxed with 2×2×2 sub-boxes in x3..x5, halved along x3; median x1 output width):
-    inherited 0.505, fresh one box 0.504, fresh 1×1×1×2×2 0.459, fresh 1×1×2×2×2 0.419 (sampled ≈ 0.15);
-    halved along x1: 0.505 / 0.505 / – / 0.427. Fewer sub-boxes for a smaller child lose most of the gain."""
-    from dkl2prism.bounds.crown import relax_network_split
-
-    split = (1,) * lo.shape[1] if pieces is None else tuple(pieces)
-    return parent_relax.on_boxes(parent, lo, hi).tightened_with(relax_network_split(ap.network, lo, hi, split))
-
-
-def bounds_for_refined(model: Any, prev: Any, plan: RefinementPlan,
-                       pieces: tuple[int, ...] | None = None) -> tuple[Any, Any]:
-    """Relaxations and posterior bounds on the refined partition, recomputing only the new cells (their
-    relaxation on ``pieces`` sub-boxes per dimension, :func:`child_relaxation`)."""
-    from dkl2prism.bounds.crown import LinearRelaxation
-    from dkl2prism.pipeline import CellBounds
-
-    P = plan.partition
-    kept = np.arange(plan.n_kept)
-    new = np.arange(plan.n_kept, P.n_cells)
-    relax_new, new_cb = box_bounds(model, prev, plan.parent[new], P.lower[new], P.upper[new], pieces)
-    relaxations = None
-    if prev.relaxations is not None and relax_new is not None:
-        # kept cells are their own parents: their relaxation is the parent's, restricted to itself
-        kept_relax = tuple(r.on_boxes(plan.parent[kept], P.lower[kept], P.upper[kept]) for r in prev.relaxations)
-        relaxations = tuple(LinearRelaxation.concat([k, rn]) for k, rn in zip(kept_relax, relax_new))
-    cb = CellBounds.concat([prev.cell_bounds.take(plan.parent[kept]), new_cb])
-    return relaxations, cb
-
-# ---------------------------------------------------------------------------------------------------
-# Look-ahead: the rows a split would give, and whether they decide the children
-
-
-@dataclass(frozen=True)
-class ChildModel:
-    """What it takes to build a prospective child's IMDP rows: the learned model and the abstraction settings."""
-
-    model: Any
-    noise_var: np.ndarray
-    truncation: float = 1e-9
-
-
-def halves(P: Partition, cells: np.ndarray, dims: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """(parent, lower, upper) of the two halves of cells[i] along dims[i]: lower half first, then upper."""
-    lo, hi = P.lower[cells], P.upper[cells]
-    k = np.arange(len(cells))
-    mid = 0.5 * (lo[k, dims] + hi[k, dims])
-    hi1, lo2 = hi.copy(), lo.copy()
-    hi1[k, dims] = mid
-    lo2[k, dims] = mid
-    return np.concatenate([cells, cells]), np.concatenate([lo, lo2]), np.concatenate([hi1, hi])
-
-
-def box_bounds(model: Any, prev: Any, parent: np.ndarray, lo: np.ndarray, hi: np.ndarray,
-               pieces: tuple[int, ...] | None = None) -> tuple[Any, Any]:
-    """(relaxations or None, CellBounds) over boxes inside cells ``parent`` of prev's partition, as for a
-    refined cell (:func:`child_relaxation` with ``pieces`` sub-boxes per dimension; the look-ahead passes
-    none: one box each). Used by the refinement itself and by the look-ahead."""
-    from dkl2prism.bounds.kernel import action_posterior_bounds
-    from dkl2prism.pipeline import CellBounds
-
-    relax = None if prev.relaxations is None else tuple(
-        child_relaxation(r, ap, parent, lo, hi, pieces) for r, ap in zip(prev.relaxations, model.actions))
-    parts = [action_posterior_bounds(ap, lo, hi, relaxation=None if relax is None else relax[a])
-             for a, ap in enumerate(model.actions)]
-    return relax, CellBounds.of_actions(parts)
-
-
-def _resolve(row_ptr: np.ndarray, lo: np.ndarray, hi: np.ndarray, v: np.ndarray, nature_min: bool) -> np.ndarray:
-    """Σ p·v of each row under nature's worst (min) or best (max) distribution within [lo, hi]:
-    lower bounds first, then the remaining mass 1 − Σ lo poured into the successors in order of
-    increasing (min) or decreasing (max) value, each up to its upper bound (rows with Σ lo ≤ 1 ≤ Σ hi).
-
-    A row whose successors all have the same value v is worth v whatever nature does; only the other
-    rows are sorted (in the '?' band most rows see only p̌ = 0). The sort key is row + value/2 (values
-    in [0, 1]): values closer than ~1e-10 may swap, which moves the result by less than that."""
-    n_rows = len(row_ptr) - 1
-    out = np.zeros(n_rows)
-    lens = np.diff(row_ptr)
-    nonempty = lens > 0
-    starts = row_ptr[:-1][nonempty]
-    v_min = np.full(n_rows, np.inf)
-    v_max = np.full(n_rows, -np.inf)
-    v_min[nonempty] = np.minimum.reduceat(v, starts)
-    v_max[nonempty] = np.maximum.reduceat(v, starts)
-    flat = nonempty & (v_max - v_min <= 0.0)
-    out[flat] = v_min[flat]
-    rows = np.flatnonzero(nonempty & ~flat)
-    if rows.size == 0:
-        return out
-    r_len = lens[rows]
-    ptr = np.concatenate([[0], np.cumsum(r_len)])
-    idx = np.repeat(row_ptr[rows] - ptr[:-1], r_len) + np.arange(ptr[-1])
-    lo, hi, v = lo[idx], hi[idx], v[idx]
-    entry_row = np.repeat(np.arange(rows.size), r_len)
-    order = np.argsort(entry_row + 0.5 * (v if nature_min else 1.0 - v))
-    lo, hi, v = lo[order], hi[order], v[order]
-    slack = hi - lo
-    remaining = 1.0 - np.bincount(entry_row, weights=lo, minlength=rows.size)
-    csum = np.cumsum(slack)
-    before = np.where(ptr[:-1] > 0, csum[np.maximum(ptr[:-1] - 1, 0)], 0.0)  # Σ slack of the earlier rows
-    p = lo + np.clip(remaining[entry_row] - (csum - slack - before[entry_row]), 0.0, slack)
-    out[rows] = np.bincount(entry_row, weights=p * v, minlength=rows.size)
-    return out
-
-def one_step_values(round_: Any, child_model: ChildModel, parent: np.ndarray, lo: np.ndarray,
-                    hi: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """(p̌', p̂') of boxes inside cells ``parent`` after one Bellman step against the round's values.
-
-    Each box's rows are built as a refined cell's would be; successors keep this round's p̌ / p̂ (from
-    the DFA state the box's first step leads to). p̌' = max_a of nature's worst value; p̂' = the best
-    value of an action attaining p̌' (the strategy's choice among ties is not known)."""
-    from dkl2prism.abstraction.builder import build_rows
-
-    P, T = round_.partition, round_.tables
-    N = P.n_cells
-    _, cb = box_bounds(child_model.model, round_, parent, lo, hi)
-    A = cb.mean_lo.shape[0]
-    s0 = T.initial_dfa_state(parent)
-    # successor values: cells by their DFA state, then outside (fails) and the truncation lump (0 for p̌,
-    # 1 for p̂); a product pair never built counts as 0 / 1
-    v_lo_all = np.nan_to_num(T.p_lo, nan=0.0)
-    v_hi_all = np.nan_to_num(T.p_hi, nan=1.0)
-    lower = np.zeros((len(parent), A))
-    upper = np.zeros((len(parent), A))
-    for c0 in range(0, len(parent), N):  # build_rows takes at most N boxes at once
-        sl = slice(c0, min(c0 + N, len(parent)))
-        C = sl.stop - sl.start
-        block = build_rows(P, np.arange(C), cb.mean_lo[:, sl], cb.mean_hi[:, sl], cb.var_lo[:, sl],
-                           cb.var_hi[:, sl], child_model.noise_var, child_model.truncation)
-        entry_row = np.repeat(np.arange(block.n_rows), np.diff(block.row_ptr))
-        src_state = s0[sl][entry_row // A]
-        col = block.col
-        is_cell = col < N
-        cc = np.where(is_cell, col, 0)
-        nxt = T.dfa_delta[src_state, T.cell_letter[cc]]
-        v_lo = np.where(is_cell, v_lo_all[cc, nxt], 0.0)
-        v_hi = np.where(is_cell, v_hi_all[cc, nxt], np.where(col == N, 0.0, 1.0))
-        lower[sl] = _resolve(block.row_ptr, block.lo, block.hi, v_lo, True).reshape(C, A)
-        upper[sl] = _resolve(block.row_ptr, block.lo, block.hi, v_hi, False).reshape(C, A)
-    best_lo = lower.max(axis=1)
-    best_hi = np.where(lower >= best_lo[:, None] - 1e-12, upper, -np.inf).max(axis=1)
-    return best_lo, best_hi
-
-
-def split_outlook(round_: Any, child_model: ChildModel, cells: np.ndarray, threshold: float) -> np.ndarray:
-    """(len(cells), n): share of each cell's volume that one Bellman step decides if it is halved along d."""
-    P = round_.partition
-    out = np.zeros((len(cells), P.dim))
-    for d in range(P.dim):
-        parent, lo, hi = halves(P, cells, np.full(len(cells), d))
-        p_lo, p_hi = one_step_values(round_, child_model, parent, lo, hi)
-        decided = (p_lo >= threshold) | (p_hi < threshold)
-        out[:, d] = 0.5 * decided.reshape(2, -1).sum(axis=0)
-    return out
-
-
 def decided_neighbour_share(round_: Any, threshold: float, cells: np.ndarray) -> np.ndarray:
     """Share of each cell's face neighbours (one cell width away, inside X) that are decided."""
     P = round_.partition
@@ -404,7 +223,7 @@ def scores(round_: Any, threshold: float) -> np.ndarray:
 
 
 def refine_partition(round_: Any, count: int, threshold: float = 0.95,
-                     child_model: ChildModel | None = None) -> RefinementPlan:
+                     child_model: ChildModel | None = None) -> RoundPlan:
     """Split (at most) ``count`` undecided cells of the round in half (module docstring).
 
     With ``child_model`` the halves that one Bellman step would decide are computed (the look-ahead) and
@@ -415,7 +234,7 @@ def refine_partition(round_: Any, count: int, threshold: float = 0.95,
     p_lo, p_hi = np.nan_to_num(p_lo), np.nan_to_num(p_hi, nan=1.0)
     cand = np.flatnonzero((p_lo < threshold) & (p_hi >= threshold))
     if cand.size == 0 or count <= 0:
-        return RefinementPlan(P, np.arange(P.n_cells), np.zeros(0, np.int64), np.zeros(0, np.int64), P.n_cells)
+        return RoundPlan(P, np.arange(P.n_cells), P.n_cells)
     vol = P.volumes[cand] / P.volumes.max()
     key = scores(round_, threshold)[cand]
     dims = choose_split_dims(round_, cand)
@@ -430,4 +249,4 @@ def refine_partition(round_: Any, count: int, threshold: float = 0.95,
     chosen = chosen[np.argsort(cand[chosen])]
     best, best_dims = cand[chosen], dims[chosen]
     new, parent = P.split(best, best_dims)
-    return RefinementPlan(new, parent, best, best_dims, P.n_cells - len(best), int(np.count_nonzero(gain[chosen])))
+    return RoundPlan(new, parent, P.n_cells - len(best), best, best_dims, int(np.count_nonzero(gain[chosen])))

@@ -1,0 +1,94 @@
+"""The transitions stage: a round's partition and posterior bounds → the IMDP of transition intervals.
+
+In a refined round the rows of an unsplit cell whose box is unchanged and none of whose successors was
+split are the previous round's rows, renumbered (the same numbers a fresh build gives them,
+:func:`~dkl2prism.abstraction.rebuild_after_split`); every other row is computed. Where too little is
+reusable (below REUSE_MIN_SHARE of the transitions) every row is computed.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from collections.abc import Callable
+from dataclasses import dataclass
+from typing import TYPE_CHECKING
+
+from dkl2prism.config import Task
+from dkl2prism.errors import ImdpError
+from dkl2prism.imdp import IMDP
+from dkl2prism.stage import ArrayStage, code_digest, stage_key
+
+if TYPE_CHECKING:
+    from dkl2prism.bounds.stage import CellBounds
+    from dkl2prism.partition import Partition
+    from dkl2prism.rounds import Round, RoundPlan
+
+REUSE_MIN_SHARE = 0.5  # reuse a refined round's rows only when they hold half the old transitions or more
+
+
+def abstract(task: Task, partition: Partition, cb: CellBounds, progress: Callable[..., None] | None = None) -> IMDP:
+    """The IMDP of the partition from its cells' posterior bounds, every row computed."""
+    from dkl2prism.abstraction import build_imdp
+
+    return build_imdp(partition, cb.mean_lo, cb.mean_hi, cb.var_lo, cb.var_hi, task.system.noise_var,
+                      task.system.action_names, truncation=task.abstraction.truncation, progress=progress)
+
+
+def abstract_refined(task: Task, plan: RoundPlan, cb: CellBounds, previous: Round,
+                     progress: Callable[..., None] | None = None) -> IMDP:
+    """The IMDP of a refined partition, reusing the previous round's rows where valid (module docstring)."""
+    from dkl2prism.abstraction import assemble_imdp, rebuild_after_split, rows_of_imdp
+    from dkl2prism.abstraction.builder import MAX_TRANSITIONS
+
+    noise, truncation = task.system.noise_var, task.abstraction.truncation
+    pb = previous.cell_bounds
+    old = rows_of_imdp(previous.imdp, pb.mean_lo, pb.mean_hi, pb.var_lo, pb.var_hi, noise, truncation)
+    block = rebuild_after_split(old, plan.partition, plan.parent, cb.mean_lo, cb.mean_hi, cb.var_lo, cb.var_hi,
+                                noise, truncation, progress, min_reuse_share=REUSE_MIN_SHARE)
+    del old
+    if block.n_transitions > MAX_TRANSITIONS:
+        raise ImdpError(
+            f"the refined abstraction has {block.n_transitions:,} transitions, more than {MAX_TRANSITIONS:,} "
+            "(about 16 GB for the product and Storm); refine fewer cells per round (--refine-count)"
+        )
+    return assemble_imdp(plan.partition, block, task.system.action_names)
+
+
+@dataclass(frozen=True)
+class TransitionsInputs:
+    task: Task
+    plan: RoundPlan
+    bounds: CellBounds
+    previous: Round | None
+
+
+class TransitionsStage(ArrayStage):
+    """Task settings, plan, posterior bounds (and the previous round) → IMDP.
+
+    Its key hashes the bounds' numbers rather than the posterior stage's key: bounds recomputed by other
+    code to the same numbers (a refactored module, say) keep the IMDP cached."""
+
+    name = "transitions"
+    title = "transition intervals"
+    artifact_type = IMDP
+
+    def key(self, i: TransitionsInputs) -> str:
+        P = i.plan.partition
+        b = i.bounds
+        return stage_key(self.name, b.mean_lo, b.mean_hi, b.var_lo, b.var_hi, P.lower, P.upper, P.label,
+                         list(P.propositions),
+                         dataclasses.asdict(i.task.abstraction), i.task.system.noise_var,
+                         list(i.task.system.action_names),
+                         None if i.previous is None else i.previous.keys[self.name],
+                         code_digest("abstraction", "bounds/transitions.py", "partition", "imdp/model.py"))
+
+    def describe(self, i: TransitionsInputs) -> str:
+        return f"{self.title} ({len(i.task.system.action_names)} actions × {i.plan.partition.n_cells} cells)"
+
+    def run(self, i: TransitionsInputs, progress: Callable[..., None]) -> IMDP:
+        if i.previous is None:
+            return abstract(i.task, i.plan.partition, i.bounds, progress)
+        return abstract_refined(i.task, i.plan, i.bounds, i.previous, progress)
+
+
+__all__ = ["REUSE_MIN_SHARE", "TransitionsInputs", "TransitionsStage", "abstract", "abstract_refined"]

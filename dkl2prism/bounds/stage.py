@@ -1,0 +1,226 @@
+"""The two bounding stages of a round: network relaxations (CROWN), then posterior mean/variance bounds.
+
+Both take the round's plan (:class:`~dkl2prism.rounds.RoundPlan`): cells ``[0, n_kept)`` are cells of the
+previous round's partition, unchanged, and keep what was computed for them (restricted to themselves);
+cells ``[n_kept, n)`` are new and are bounded here. The initial round is the plan with no previous round
+and every cell new, so the initial and the refined rounds run the same code.
+
+A new cell inside a cell of the previous round (a child) gets a fresh CROWN pass intersected with its
+parent's linear relaxation evaluated on the child's box (:func:`relax_boxes`): a linear bound valid on a
+box is valid on every sub-box, so the intersection of two valid enclosures is one; the parent's lines
+alone would keep the slack of the parent's unstable ReLUs, which does not shrink with the child (Dubins
+S-DKL, x1 output on an eighth of a cell: 0.055 wide from the parent's lines, 0.020 fresh, 0.017 sampled).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from collections.abc import Callable
+from dataclasses import dataclass
+from typing import TYPE_CHECKING, Any
+
+import numpy as np
+
+from dkl2prism.bounds.crown import LinearRelaxation
+from dkl2prism.stage import ArrayStage, code_digest, stage_key
+
+if TYPE_CHECKING:
+    from dkl2prism.rounds import Round, RoundPlan
+
+RELAXATION_FIELDS = ("lower", "upper", "A_lo", "b_lo", "A_hi", "b_hi", "out_lo", "out_hi")
+
+
+@dataclass(frozen=True)
+class CellBounds:
+    """Posterior mean/variance bounds of f(x, a) over every cell: arrays (n_actions, n_cells, n)."""
+
+    mean_lo: np.ndarray
+    mean_hi: np.ndarray
+    var_lo: np.ndarray
+    var_hi: np.ndarray
+
+    def take(self, cells: np.ndarray) -> CellBounds:
+        return CellBounds(*(getattr(self, f.name)[:, cells] for f in dataclasses.fields(self)))
+
+    @staticmethod
+    def concat(parts: list[CellBounds]) -> CellBounds:
+        return CellBounds(
+            *(np.concatenate([getattr(p, f.name) for p in parts], axis=1) for f in dataclasses.fields(CellBounds))
+        )
+
+    @staticmethod
+    def of_actions(parts: list[Any]) -> CellBounds:
+        """From one PosteriorBoxBounds (arrays (n_cells, n)) per action, in action order."""
+        return CellBounds(*(np.stack([getattr(p, f.name) for p in parts]) for f in dataclasses.fields(CellBounds)))
+
+    def to_arrays(self) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
+        return dataclasses.asdict(self), {}
+
+    @classmethod
+    def from_arrays(cls, arrays: dict[str, np.ndarray], meta: dict[str, Any]) -> CellBounds:
+        return cls(**{f.name: arrays[f.name] for f in dataclasses.fields(cls)})
+
+
+@dataclass(frozen=True)
+class NetworkRelaxations:
+    """One CROWN :class:`LinearRelaxation` per action over every cell of a partition; ``per_action`` is
+    None for a model without networks (the plain GP)."""
+
+    per_action: tuple[LinearRelaxation, ...] | None
+
+    def to_arrays(self) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
+        if self.per_action is None:
+            return {}, {"n": 0}
+        arrays = {f"{a}_{f}": getattr(r, f) for a, r in enumerate(self.per_action) for f in RELAXATION_FIELDS}
+        return arrays, {"n": len(self.per_action)}
+
+    @classmethod
+    def from_arrays(cls, arrays: dict[str, np.ndarray], meta: dict[str, Any]) -> NetworkRelaxations:
+        n = int(meta["n"])
+        if n == 0:
+            return cls(None)
+        return cls(tuple(LinearRelaxation(**{f: arrays[f"{a}_{f}"] for f in RELAXATION_FIELDS}) for a in range(n)))
+
+
+def take_relaxation(r: LinearRelaxation, cells: np.ndarray) -> LinearRelaxation:
+    """The relaxation of the cells ``cells`` only (the same numbers: every field is per cell)."""
+    return LinearRelaxation(**{f: getattr(r, f)[cells] for f in RELAXATION_FIELDS})
+
+
+def relax_boxes(model: Any, lo: np.ndarray, hi: np.ndarray, pieces: tuple[int, ...] | None = None,
+                parents: tuple[LinearRelaxation, ...] | None = None, parent: np.ndarray | None = None,
+                progress: Callable[..., None] | None = None) -> tuple[LinearRelaxation, ...] | None:
+    """CROWN relaxation of each action's network over the boxes [lo, hi] (None for the plain GP).
+
+    ``pieces`` (the task's abstraction.relax_split; None = one box): each box's output box is also bounded
+    on pieces[d] equal sub-boxes per dimension d and tightened to their hull (bounds/crown.py:
+    relax_network_split); the linear bounds stay the whole box's. With ``parents`` (one relaxation per
+    action over the previous partition) each box lies inside cell ``parent[i]`` of it, and the fresh pass
+    is intersected with the parent's lines evaluated on the box (module docstring)."""
+    from dkl2prism.bounds.crown import relax_network_split
+
+    if all(ap.network is None for ap in model.actions):
+        return None
+    split = (1,) * lo.shape[1] if pieces is None else tuple(pieces)
+    out = []
+    for a, ap in enumerate(model.actions):
+        if parents is None:
+            out.append(relax_network_split(ap.network, lo, hi, split))
+        else:
+            assert parent is not None
+            out.append(child_relaxation(parents[a], ap.network, parent, lo, hi, pieces))
+        if progress is not None:
+            progress(f"{a + 1}/{len(model.actions)} actions")
+    return tuple(out)
+
+
+def child_relaxation(parent_relax: LinearRelaxation, network: Any, parent: np.ndarray, lo: np.ndarray,
+                     hi: np.ndarray, pieces: tuple[int, ...] | None = None) -> LinearRelaxation:
+    """The relaxation of ``network`` on the child boxes [lo, hi] inside cells ``parent``: a fresh CROWN pass
+    on the children (on ``pieces`` sub-boxes per dimension, as for a whole cell), its output box intersected
+    with the parent's lines over the child (both hold: module docstring). CROWN on 18,400 children takes
+    about a second per action. Measured on sys5d (400 cells relaxed with 2×2×2 sub-boxes in x3..x5, halved
+    along x3; median x1 output width): inherited 0.505, fresh one box 0.504, fresh 1×1×1×2×2 0.459, fresh
+    1×1×2×2×2 0.419 (sampled ≈ 0.15); halved along x1: 0.505 / 0.505 / – / 0.427. Fewer sub-boxes for a
+    smaller child lose most of the gain."""
+    from dkl2prism.bounds.crown import relax_network_split
+
+    split = (1,) * lo.shape[1] if pieces is None else tuple(pieces)
+    return parent_relax.on_boxes(parent, lo, hi).tightened_with(relax_network_split(network, lo, hi, split))
+
+
+def posterior_on_boxes(model: Any, lo: np.ndarray, hi: np.ndarray,
+                       relaxations: tuple[LinearRelaxation, ...] | None,
+                       progress: Callable[..., None] | None = None) -> CellBounds:
+    """Posterior mean and variance bounds of every action over the boxes [lo, hi], using each action's
+    relaxation of these boxes (or relaxing the network once itself where none is given)."""
+    from dkl2prism.bounds.kernel import action_posterior_bounds
+
+    parts = []
+    for a, ap in enumerate(model.actions):
+        r = None if relaxations is None else relaxations[a]
+        parts.append(action_posterior_bounds(ap, lo, hi, relaxation=r))
+        if progress is not None:
+            progress(f"{a + 1}/{len(model.actions)} actions")
+    return CellBounds.of_actions(parts)
+
+
+def _new_cells(plan: RoundPlan) -> np.ndarray:
+    return np.arange(plan.n_kept, plan.partition.n_cells)
+
+
+@dataclass(frozen=True)
+class RelaxationInputs:
+    model: Any
+    learn_key: str
+    plan: RoundPlan
+    previous: Round | None
+    pieces: tuple[int, ...]
+
+
+class RelaxationStage(ArrayStage):
+    """Model, round plan, previous round → NetworkRelaxations of every cell of the plan's partition."""
+
+    name = "relaxation"
+    title = "CROWN relaxation"
+    artifact_type = NetworkRelaxations
+
+    def key(self, i: RelaxationInputs) -> str:
+        P = i.plan.partition
+        return stage_key(self.name, i.learn_key, P.lower, P.upper, i.plan.parent, i.plan.n_kept, list(i.pieces),
+                         None if i.previous is None else i.previous.keys[self.name], code_digest("bounds/crown.py"))
+
+    def describe(self, i: RelaxationInputs) -> str:
+        new = "" if i.plan.n_kept == 0 else " new"
+        return f"{self.title} of {len(i.model.actions)} networks over {i.plan.n_new}{new} cells"
+
+    def run(self, i: RelaxationInputs, progress: Callable[..., None]) -> NetworkRelaxations:
+        P, new = i.plan.partition, _new_cells(i.plan)
+        prev = None if i.previous is None else i.previous.relaxations
+        fresh = relax_boxes(i.model, P.lower[new], P.upper[new], i.pieces, parents=prev,
+                            parent=None if prev is None else i.plan.parent[new], progress=progress)
+        if fresh is None or i.plan.n_kept == 0:
+            return NetworkRelaxations(fresh)
+        assert prev is not None
+        # kept cells are their own parents: their relaxation is the parent's, restricted to itself
+        kept = np.arange(i.plan.n_kept)
+        kept_relax = tuple(r.on_boxes(i.plan.parent[kept], P.lower[kept], P.upper[kept]) for r in prev)
+        return NetworkRelaxations(tuple(LinearRelaxation.concat([k, f]) for k, f in zip(kept_relax, fresh)))
+
+
+@dataclass(frozen=True)
+class PosteriorInputs:
+    model: Any
+    plan: RoundPlan
+    relaxations: NetworkRelaxations
+    relaxation_key: str
+    previous: Round | None
+
+
+class PosteriorStage(ArrayStage):
+    """Model, plan, this round's relaxations, previous round → posterior bounds of every cell."""
+
+    name = "posterior_bounds"
+    title = "posterior mean/variance bounds"
+    artifact_type = CellBounds
+
+    def key(self, i: PosteriorInputs) -> str:
+        return stage_key(self.name, i.relaxation_key, None if i.previous is None else i.previous.keys[self.name],
+                         code_digest("bounds", "learning/posterior.py"))
+
+    def describe(self, i: PosteriorInputs) -> str:
+        if i.plan.n_kept == 0:
+            return self.title
+        return f"{self.title} of {i.plan.n_new} new cells"
+
+    def run(self, i: PosteriorInputs, progress: Callable[..., None]) -> CellBounds:
+        P, new = i.plan.partition, _new_cells(i.plan)
+        rel = i.relaxations.per_action
+        new_rel = None if rel is None else tuple(take_relaxation(r, new) for r in rel)
+        if i.plan.n_kept == 0:
+            new_rel = rel  # every cell is new: the relaxations as they are
+        fresh = posterior_on_boxes(i.model, P.lower[new], P.upper[new], new_rel, progress)
+        if i.plan.n_kept == 0:
+            return fresh
+        assert i.previous is not None
+        return CellBounds.concat([i.previous.cell_bounds.take(i.plan.parent[:i.plan.n_kept]), fresh])

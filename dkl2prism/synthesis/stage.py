@@ -1,0 +1,142 @@
+"""The synthesis stage: a round's IMDP and the task's DFA → the product, Storm's robust strategy
+(improved and certified, synthesis/certified.py), and per (cell, DFA state) the strategy and its bounds
+[p̌, p̂]: a :class:`RoundStrategy`.
+
+Pairs whose DFA state has already decided the run are merged into the product's accept/reject sinks;
+their values are exact (1 once accepted, 0 once rejected) and their action is ``NO_ACTION`` (the
+controller reads them off the DFA).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from dkl2prism.config import Task
+from dkl2prism.imdp import IMDP
+from dkl2prism.partition import Partition
+from dkl2prism.report import Reporter
+from dkl2prism.stage import ArrayStage, code_digest, stage_key
+from dkl2prism.strategy import NO_ACTION, StrategyTables
+
+
+@dataclass(frozen=True)
+class RoundStrategy:
+    """The strategy and its bounds per (cell, DFA state), the product's size and the synthesis record of
+    summary.json (method, certified, optimality gap, ...); ``product_s`` the product's build time."""
+
+    strategy: np.ndarray  # (n_cells, n_dfa_states) int64, NO_ACTION where none is needed or possible
+    p_lo: np.ndarray  # (n_cells, n_dfa_states) float64
+    p_hi: np.ndarray
+    product_states: int
+    record: dict[str, Any] | None  # None in caches written before records were kept
+    product_s: float = 0.0
+
+    def to_arrays(self) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
+        return ({"strategy": self.strategy, "p_lo": self.p_lo, "p_hi": self.p_hi},
+                {"product_states": self.product_states, "synthesis": self.record})
+
+    @classmethod
+    def from_arrays(cls, arrays: dict[str, np.ndarray], meta: dict[str, Any]) -> RoundStrategy:
+        return cls(arrays["strategy"], arrays["p_lo"], arrays["p_hi"], int(meta["product_states"]),
+                   meta.get("synthesis"))
+
+
+def make_dfa(task: Task) -> Any:
+    """The task formula's DFA over its regions' propositions (ltlf2dfa + MONA)."""
+    from dkl2prism.spec import ltlf_to_dfa
+
+    return ltlf_to_dfa(task.formula, tuple(task.regions))
+
+
+def synthesize_round(task: Task, imdp: IMDP, dfa: Any, progress: Callable[..., None] | None = None) -> RoundStrategy:
+    """Product with the DFA, Storm's robust strategy (improved and certified), p̌ and p̂ per (cell, DFA state)."""
+    from dkl2prism.spec import build_product
+    from dkl2prism.synthesis import synthesize
+
+    cfg = task.synthesis
+    t0 = time.perf_counter()
+    product = build_product(imdp, dfa)
+    product_s = time.perf_counter() - t0
+    if progress is not None:
+        progress(f"product: {product.n_states} states, built in {product_s:.2f} s")
+    result = synthesize(product, precision=cfg.precision, progress=progress,
+                        no_guarantee_action=cfg.no_guarantee_action, engine=cfg.engine,
+                        storm_precision=cfg.storm_precision if cfg.engine == "certified" else None)
+    strategy, p_lo, p_hi = result.dense_tables(product, imdp.n_cells, dfa.n_states)
+    acc = np.asarray(dfa.accepting, dtype=bool)
+    rej = np.asarray(dfa.rejecting, dtype=bool)
+    p_lo, p_hi = p_lo.copy(), p_hi.copy()
+    p_lo[:, acc], p_hi[:, acc] = 1.0, 1.0
+    p_lo[:, rej], p_hi[:, rej] = 0.0, 0.0
+    strategy = np.where(np.isnan(p_lo), NO_ACTION, strategy).astype(np.int64)
+    return RoundStrategy(strategy, p_lo, p_hi, int(product.n_states), result.record(), product_s)
+
+
+def report_synthesis(record: dict[str, Any] | None, rep: Reporter) -> None:
+    """One line on what synthesis certified; a loud warning where it could not."""
+    if record is None:
+        return
+    if record["certified"]:
+        rep.info(f"  synthesis: certified; optimality gap p* - p_lo over the cells: max "
+                 f"{record['optimality_gap_max']:.2e}, mean {record['optimality_gap_mean']:.2e}; "
+                 f"{record['strategy_iterations']} strategy iteration(s) from Storm's strategy at precision "
+                 f"{record['storm_precision']:g}")
+    else:
+        rep.warn("!" * 78)
+        rep.warn(f"synthesis NOT certified: {record['method']}. p_lo and p_hi come from value iteration that "
+                 "stopped early; they err on the safe side but have no error bound.")
+        rep.warn("!" * 78)
+
+
+def strategy_tables(task: Task, partition: Partition, dfa: Any, result: RoundStrategy) -> StrategyTables:
+    """What the controller needs: the partition, the DFA and the per-(cell, DFA state) strategy and bounds."""
+    return StrategyTables(
+        partition=partition, action_names=task.system.action_names, dfa_delta=np.asarray(dfa.delta),
+        dfa_initial=int(dfa.initial), dfa_accepting=np.asarray(dfa.accepting, dtype=bool),
+        dfa_rejecting=np.asarray(dfa.rejecting, dtype=bool), cell_letter=cell_letters(partition, dfa),
+        strategy=result.strategy, p_lo=result.p_lo, p_hi=result.p_hi,
+    )
+
+
+def cell_letters(partition: Partition, dfa: Any) -> np.ndarray:
+    """Letter (bitmask over the DFA's propositions) of each cell; regions the formula ignores read as ∅."""
+    bit = np.zeros(len(partition.propositions) + 1, dtype=np.int64)  # index label+1; label -1 → 0
+    for i, p in enumerate(partition.propositions):
+        if p in dfa.propositions:
+            bit[i + 1] = 1 << dfa.propositions.index(p)
+    return bit[partition.label + 1]
+
+
+@dataclass(frozen=True)
+class SynthesisInputs:
+    task: Task
+    imdp: IMDP
+    imdp_key: str
+    dfa: Any
+
+
+class SynthesisStage(ArrayStage):
+    """IMDP, DFA, synthesis settings → RoundStrategy."""
+
+    name = "synthesis"
+    title = "product and Storm synthesis"
+    artifact_type = RoundStrategy
+
+    def key(self, i: SynthesisInputs) -> str:
+        return stage_key(self.name, i.imdp_key, i.task.formula, dataclasses.asdict(i.task.synthesis),
+                         code_digest("synthesis", "spec"))
+
+    def describe(self, i: SynthesisInputs) -> str:
+        cfg = i.task.synthesis
+        if cfg.engine == "certified":
+            return "Storm robust synthesis, improved and certified"  # on the product IMDP × DFA, built first
+        return f"Storm robust synthesis (precision {cfg.precision:g}), certified evaluation"
+
+    def run(self, i: SynthesisInputs, progress: Callable[..., None]) -> RoundStrategy:
+        return synthesize_round(i.task, i.imdp, i.dfa, progress)
