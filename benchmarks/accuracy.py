@@ -45,7 +45,8 @@ def main(argv: list[str] | None = None) -> int:
         task = load_task(ROOT / "specs" / SPECS[name])
         overrides = {k: v for k, v in (("epochs", args.epochs), ("gp_steps", args.gp_steps),
                                        ("gp_lr", args.gp_lr)) if v is not None}
-        task = dataclasses.replace(task, model=dataclasses.replace(task.model, **overrides))
+        task = dataclasses.replace(task, method=dataclasses.replace(task.method,
+                                                                  model=dataclasses.replace(task.model, **overrides)))
         print(f"== {name}: |D_a| {task.data.n_per_action}, |D_pred| {task.data.n_pred}, "
               f"hold-out {task.data.n_holdout}, hidden {task.model.hidden}, epochs {task.model.epochs}, "
               f"gp {task.model.gp_steps} steps lr {task.model.gp_lr}", flush=True)

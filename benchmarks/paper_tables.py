@@ -52,7 +52,8 @@ def main() -> None:
         spec, kind, n_ref, count, *rule = EXPERIMENTS[name]
         task = load_task(ROOT / "specs" / f"{spec}.toml").with_model_kind(kind)
         if rule:
-            task = replace(task, synthesis=replace(task.synthesis, no_guarantee_action=rule[0]))
+            task = replace(task, method=replace(task.method, synthesis=replace(task.synthesis,
+                                                                          no_guarantee_action=rule[0])))
         task = task.with_refinement(n_ref if args.refinements is None else args.refinements, count)
         run_dir = ROOT / "runs" / "bench" / name
         t0 = time.perf_counter()

@@ -12,7 +12,8 @@ Stages (one subpackage each, read ``pipeline.py`` for the whole method):
     strategy        Controller: continuous state → action, tracking the DFA
     refine, validate, plots, io, cli
 
-Public verbs: ``load_task``, ``run_task``, ``load_run``; artifacts: ``Task``, ``Run``, ``Controller``;
+Public verbs: ``load_task``, ``run_task``, ``load_run``; artifacts: ``Task`` (a ``Problem`` and the ``Method``
+that solves it), ``Run``, ``Controller``;
 ``NO_ACTION`` (-1), what ``Controller.act`` returns where the strategy has no action (the run is decided, or
 was reached only through the ``truncated`` lump, where nothing is guaranteed).
 """
@@ -24,15 +25,16 @@ __version__ = "0.1.0"
 from typing import TYPE_CHECKING, Any
 
 if TYPE_CHECKING:
-    from dkl2prism.config import Task, load_task
+    from dkl2prism.config import Method, Problem, Task, load_task
     from dkl2prism.runner import Run, load_run, run_task
     from dkl2prism.strategy import NO_ACTION, Controller
 
-__all__ = ["NO_ACTION", "Controller", "Run", "Task", "__version__", "load_run", "load_task", "run_task"]
+__all__ = ["NO_ACTION", "Controller", "Method", "Problem", "Run", "Task", "__version__", "load_run", "load_task",
+           "run_task"]
 
 
 def __getattr__(name: str) -> Any:  # lazy: `import dkl2prism` stays cheap (no torch, no stormpy)
-    if name in ("Task", "load_task"):
+    if name in ("Method", "Problem", "Task", "load_task"):
         from dkl2prism import config
 
         return getattr(config, name)

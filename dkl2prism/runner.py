@@ -117,7 +117,7 @@ def _run_in(task: Task, out: Path, rep: Reporter | None, plots: bool) -> Run:
     keep_freed_memory_for_reuse()  # every stage allocates and frees large temporaries in loops (tuning.py)
     pl.check_task_runs(task)
     dfa = pl.make_dfa(task)  # cheap, and fails early on a bad formula
-    rd = RunDir.create(out, Path(task.source).read_text() if task.source else "", {"task": task.name})
+    rd = RunDir.create(out, Path(task.source).read_text() if task.source else task.to_toml(), {"task": task.name})
     rd.record_environment()
     if task.system.source:  # keep the system definition with the run, so that it can be validated later
         from dkl2prism.io.atomic import atomic_write_text
@@ -434,10 +434,9 @@ def _learn_key(task: Task) -> str:
     """The learning stage's key: everything the learned model depends on. It hashes the *contents* of the
     system file and of a pretrained model directory, not their names: an edited models/sys2d.py (or a
     re-trained model at the same path) must not reuse the old model and its bounds."""
-    raw = task.raw
     X = task.system.state_space
-    return _hash("learn", task.system.name, raw.get("system"), X.lower, X.upper, task.system.noise_var,
-                 list(task.system.action_names), raw.get("data", {}), dataclasses.asdict(task.model),
+    return _hash("learn", task.system.name, X.lower, X.upper, task.system.noise_var,
+                 list(task.system.action_names), dataclasses.asdict(task.data), dataclasses.asdict(task.model),
                  task.seed, _file_digest(task.data_path()), _code_digest("learning", "data", "systems"),
                  _file_digest(Path(task.system.source) if task.system.source else None),
                  _tree_digest(_pretrained_dir(task)))
