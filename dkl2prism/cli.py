@@ -20,11 +20,14 @@ from collections.abc import Iterator
 from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
-from typing import TextIO
+from typing import TYPE_CHECKING, TextIO
 
 from dkl2prism.errors import Dkl2PrismError
 from dkl2prism.io.atomic import atomic_write_text
 from dkl2prism.report import Reporter
+
+if TYPE_CHECKING:
+    from dkl2prism.config import Task
 
 EXIT_BAD_INPUT = 2
 EXIT_INTERNAL = 1
@@ -56,6 +59,28 @@ def _sigterm_as_interrupt() -> Iterator[None]:
         signal.signal(signal.SIGTERM, old)
 
 
+class _HelpFormatter(argparse.ArgumentDefaultsHelpFormatter):
+    """Shows each option's default, except where there is none to show (flags, and options whose absence
+    means "as the task file says")."""
+
+    def _get_help_string(self, action: argparse.Action) -> str | None:
+        if action.default is None or action.default is False:
+            return action.help
+        return super()._get_help_string(action)
+
+
+def _global_options(parser: argparse.ArgumentParser, default: object) -> None:
+    """--quiet/--verbose/--log, on the main parser (default None) and again on every command (default
+    SUPPRESS, so that what was given before the command is kept unless given again after it)."""
+    group = parser.add_argument_group("global options (before or after the command)")
+    loudness = group.add_mutually_exclusive_group()
+    loudness.add_argument("--quiet", action="store_true", default=default,
+                          help="print only warnings, errors and the final table")
+    loudness.add_argument("--verbose", action="store_true", default=default, help="print details of every stage")
+    group.add_argument("--log", metavar="FILE", default=default,
+                       help="also write a log (with tracebacks of internal errors) to FILE")
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(
         prog="dkl2prism",
@@ -65,47 +90,44 @@ def build_parser() -> argparse.ArgumentParser:
             "robust strategy for an LTLf task with Storm, refine, and validate by simulation."
         ),
         epilog="Example: dkl2prism run specs/sys2d_phi2.toml --out runs/sys2d",
+        formatter_class=_HelpFormatter,
     )
     from dkl2prism import __version__
 
     p.add_argument("--version", action="version", version=f"dkl2prism {__version__}")
-
-    def global_options(parser: argparse.ArgumentParser, default: object) -> None:
-        parser.add_argument("--quiet", action="store_true", default=default,
-                            help="print only warnings, errors and the final table")
-        parser.add_argument("--verbose", action="store_true", default=default, help="print details of every stage")
-        parser.add_argument("--log", metavar="FILE", default=default,
-                            help="also write a log (with tracebacks of internal errors) to FILE")
-
-    global_options(p, None)
+    _global_options(p, None)
     p.set_defaults(quiet=False, verbose=False, log=None)
-    # the same options after the command (`dkl2prism export RUN --quiet`); SUPPRESS keeps what was given before it
-    common = argparse.ArgumentParser(add_help=False)
-    global_options(common, argparse.SUPPRESS)
     sub = p.add_subparsers(dest="command", required=True, metavar="COMMAND")
 
-    r = sub.add_parser("run", parents=[common],
+    r = sub.add_parser("run", formatter_class=_HelpFormatter,
                        help="run a task end to end (learn, abstract, synthesise, refine, summarise)",
                        description="Run a task file end to end. Finished stages are cached in the output "
                                    "directory; re-running resumes from the last finished stage.")
     r.add_argument("spec", help="task file (TOML), e.g. specs/sys2d_phi2.toml")
-    r.add_argument("--out", metavar="DIR", help="run directory (default: runs/<task name>)")
-    r.add_argument("--model", metavar="KIND", help="override the model kind: gp, nngp, nngp-l, f-dkl, f-dkl-l, "
-                                                    "s-dkl, s-dkl-l")
-    r.add_argument("--refinements", type=int, metavar="N", help="refinement rounds (overrides the task file)")
-    r.add_argument("--refine-count", type=int, metavar="K", help="cells split per refinement round")
-    r.add_argument("--no-plots", action="store_true", help="skip the PNG plots")
+    overrides = r.add_argument_group(
+        "task overrides", "each replaces the task file's key of the same name (default: the task file's value) "
+                          "and is checked as that key is")
+    overrides.add_argument("--model-kind", "--model", dest="model_kind", metavar="KIND",
+                           help="model.kind: gp, nngp, nngp-l, f-dkl, f-dkl-l, s-dkl, s-dkl-l")
+    overrides.add_argument("--refine-rounds", "--refinements", dest="refine_rounds", type=int, metavar="N",
+                           help="refine.rounds: refinement rounds")
+    overrides.add_argument("--refine-count", type=int, metavar="K", help="refine.count: cells split per round")
+    output = r.add_argument_group("output")
+    output.add_argument("--out", metavar="DIR", help="run directory (default: runs/<task name>)")
+    output.add_argument("--no-plots", action="store_true", help="skip the PNG plots")
 
-    a = sub.add_parser("accuracy", parents=[common],
+    a = sub.add_parser("accuracy", formatter_class=_HelpFormatter,
                        help="learning accuracy and calibration (the paper's Table II)",
                        description="Train models on the task's data and report max err_mu, max err_sigma, "
                                    "2-sigma coverage and z quantiles over test points, raw and calibrated.")
     a.add_argument("spec", help="task file (TOML)")
-    a.add_argument("--models", default="all", help="comma-separated kinds or 'all' (default)")
-    a.add_argument("--n-test", type=int, default=100_000, help="test points (default 100000)")
-    a.add_argument("--json", metavar="FILE", help="write the results as JSON to FILE")
+    models = a.add_argument_group("models")
+    models.add_argument("--models", default="all", metavar="KINDS", help="comma-separated model kinds, or 'all'")
+    models.add_argument("--n-test", type=int, default=100_000, metavar="N", help="test points")
+    output = a.add_argument_group("output")
+    output.add_argument("--json", metavar="FILE", help="write the results as JSON to FILE")
 
-    e = sub.add_parser("export", parents=[common],
+    e = sub.add_parser("export", formatter_class=_HelpFormatter,
                        help="write a run's IMDP, product, strategy and properties for Storm and PRISM",
                        description="Export a finished run (its last refinement round) for Storm and PRISM: the "
                                    "IMDP (imdp.*), the product IMDP x DFA (product.*), the interval DTMC the "
@@ -114,15 +136,16 @@ def build_parser() -> argparse.ArgumentParser:
                                    "(product.props, induced.props): Pmin=? [F \"accept\"] on induced.* gives p_lo, "
                                    "1 - Pmin=? [F \"fail\"] gives p_hi.")
     e.add_argument("run_dir", help="a run directory written by 'dkl2prism run'")
-    e.add_argument("--format", choices=["drn", "prism", "all", "imdp"], default="all",
-                   help="drn: the Storm DRN files (.drn) and the strategy; prism: the PRISM files (.tra/.lab/.sta, "
-                        ".props) and the strategy; all (default): both; imdp: the IMDP alone, in both formats")
-    e.add_argument("--to", metavar="DIR", help="output directory (default: the run directory)")
-    e.add_argument("--pad-choices", action="store_true",
-                   help="give every state of product.* as many choices as the state with the most (copies of "
-                        "its last choice; values unchanged), for readers that need it, e.g. IntervalMDP.jl")
+    output = e.add_argument_group("output")
+    output.add_argument("--format", choices=["drn", "prism", "all", "imdp"], default="all",
+                        help="drn: the Storm DRN files (.drn) and the strategy; prism: the PRISM files (.tra/.lab/"
+                             ".sta, .props) and the strategy; all: both; imdp: the IMDP alone, in both formats")
+    output.add_argument("--to", metavar="DIR", help="output directory (default: the run directory)")
+    output.add_argument("--pad-choices", action="store_true",
+                        help="give every state of product.* as many choices as the state with the most (copies "
+                             "of its last choice; values unchanged), for readers that need it, e.g. IntervalMDP.jl")
 
-    c = sub.add_parser("check", parents=[common],
+    c = sub.add_parser("check", formatter_class=_HelpFormatter,
                        help="run the robust LTLf query with Storm on an existing IMDP file",
                        description="Read an IMDP (DRN with double-interval values, or a PRISM .tra with .lab and .sta "
                                    "beside it) whose state labels carry the formula's propositions; report the "
@@ -131,29 +154,35 @@ def build_parser() -> argparse.ArgumentParser:
                                    "check that p_lo and p_hi of the strategy.csv beside it are sound bounds for it "
                                    "(certificate check) and report how close they are to the strategy's values.")
     c.add_argument("file", help="IMDP file: .drn, or .tra (with .lab and .sta beside it); or an exported product.drn")
-    c.add_argument("--formula", help="LTLf formula over the file's state labels, e.g. 'G(!b) & F(a)' (required "
-                                     "unless the file is an exported product)")
-    c.add_argument("--precision", type=float, default=1e-6,
-                   help="below this a state counts as having no guarantee (default 1e-6); the bounds are certified")
-    c.add_argument("--json", metavar="FILE", help="write per-state results as JSON")
+    synthesis = c.add_argument_group("synthesis")
+    synthesis.add_argument("--formula", help="LTLf formula over the file's state labels, e.g. 'G(!b) & F(a)' "
+                                             "(required unless the file is an exported product)")
+    synthesis.add_argument("--precision", type=float, default=1e-6,
+                           help="below this a state counts as having no guarantee; the bounds are certified")
+    output = c.add_argument_group("output")
+    output.add_argument("--json", metavar="FILE", help="write per-state results as JSON")
 
-    v = sub.add_parser("validate", parents=[common],
+    v = sub.add_parser("validate", formatter_class=_HelpFormatter,
                        help="simulate the true system under the controller and compare with [p_lo, p_hi]",
                        description="Needs a simulator (a benchmark system): samples cells stratified over "
                                    "Q^yes/Q^no/Q^?, runs the controller from uniform initial states and tests the "
                                    "empirical success rate against the guaranteed bounds (Wilson interval).")
     v.add_argument("run_dir", help="a run directory written by 'dkl2prism run'")
-    v.add_argument("--cells", type=int, default=60, help="cells to sample (default 60)")
-    v.add_argument("--runs", type=int, default=200, help="runs per cell (default 200)")
-    v.add_argument("--horizon", type=int, default=200, help="maximum steps per run (default 200)")
-    v.add_argument("--seed", type=int, default=0)
+    simulation = v.add_argument_group("simulation")
+    simulation.add_argument("--cells", type=int, default=60, help="cells to sample")
+    simulation.add_argument("--runs", type=int, default=200, help="runs per cell")
+    simulation.add_argument("--horizon", type=int, default=200, help="maximum steps per run")
+    simulation.add_argument("--seed", type=int, default=0, help="seed of the sampled cells, initial states and noise")
+
+    for command in (r, a, e, c, v):
+        _global_options(command, argparse.SUPPRESS)
     return p
 
 
 def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)  # usage errors: argparse prints them and exits with 2
-    if args.quiet and args.verbose:
+    if args.quiet and args.verbose:  # one before the command and one after it: argparse sees two parsers
         print("error: --quiet and --verbose contradict each other; give at most one", file=sys.stderr)
         return EXIT_BAD_INPUT
     try:
@@ -217,15 +246,7 @@ def _dispatch(args: argparse.Namespace, rep: CliReporter) -> int:
         from dkl2prism.config import load_task
         from dkl2prism.runner import print_summary_table, run_task
 
-        task = load_task(args.spec)
-        if args.model:
-            task = task.with_model_kind(args.model)
-        if args.refinements is not None or args.refine_count is not None:
-            if (args.refinements is not None and args.refinements < 0) or (
-                args.refine_count is not None and args.refine_count <= 0
-            ):
-                raise Dkl2PrismError("--refinements must be ≥ 0 and --refine-count > 0")
-            task = task.with_refinement(args.refinements, args.refine_count)
+        task = _with_overrides(load_task(args.spec), args)
         out = Path(args.out) if args.out else Path("runs") / task.name
         args.out = str(out)  # where an internal error's traceback goes (crash.log in the run directory)
         _preflight(task)
@@ -238,11 +259,9 @@ def _dispatch(args: argparse.Namespace, rep: CliReporter) -> int:
 
         task = load_task(args.spec)
         kinds = list(MODEL_KINDS) if args.models == "all" else [k.strip() for k in args.models.split(",") if k.strip()]
-        for k in kinds:
-            if k not in MODEL_KINDS:
-                raise Dkl2PrismError(
-                    f"--models: unknown model kind '{k}'; choose from {', '.join(MODEL_KINDS)} or 'all'"
-                )
+        for k in kinds:  # each kind checked by the constructors before any model is trained
+            with _blaming("--models"):
+                task.with_model_kind(k)
         if args.n_test <= 0:
             raise Dkl2PrismError("--n-test must be positive")
         if task.data.file is not None:
@@ -279,6 +298,31 @@ def _dispatch(args: argparse.Namespace, rep: CliReporter) -> int:
         _emit(rep, format_validation(report))
         return 0
     raise Dkl2PrismError(f"unknown command {args.command}")
+
+
+def _with_overrides(task: Task, args: argparse.Namespace) -> Task:
+    """The task with the values given by `run`'s task overrides (checked by the task's constructors)."""
+    if args.model_kind is not None:
+        with _blaming("--model-kind"):
+            task = task.with_model_kind(args.model_kind)
+    if args.refine_rounds is not None:
+        with _blaming("--refine-rounds"):
+            task = task.with_refinement(args.refine_rounds, None)
+    if args.refine_count is not None:
+        with _blaming("--refine-count"):
+            task = task.with_refinement(None, args.refine_count)
+    return task
+
+
+@contextmanager
+def _blaming(flag: str) -> Iterator[None]:
+    """A ConfigError raised inside (a constructor's message about the value) also names the flag that gave it."""
+    from dkl2prism.errors import ConfigError
+
+    try:
+        yield
+    except ConfigError as e:
+        raise ConfigError(f"{flag}: {e}") from None
 
 
 def _emit(rep: CliReporter, text: str) -> None:

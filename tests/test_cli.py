@@ -161,12 +161,42 @@ def test_task_unknown_model_kind(capsys: pytest.CaptureFixture[str], tmp_path: P
     run_rejected(capsys, tmp_path, task, r"unknown model kind 'sdkl'", r"did you mean 's-dkl'")
 
 
-def test_model_override_unknown_kind(capsys: pytest.CaptureFixture[str], tmp_path: Path) -> None:
-    run_rejected(capsys, tmp_path, TINY, r"--model: unknown model kind 'fdkl'", extra=("--model", "fdkl"))
+@pytest.mark.parametrize("flag", ["--model-kind", "--model"])
+def test_model_override_unknown_kind(capsys: pytest.CaptureFixture[str], tmp_path: Path, flag: str) -> None:
+    run_rejected(capsys, tmp_path, TINY, r"--model-kind: model\.kind: unknown model kind 'fdkl'",
+                 r"did you mean 'f-dkl'", extra=(flag, "fdkl"))
 
 
-def test_negative_refinement_rounds(capsys: pytest.CaptureFixture[str], tmp_path: Path) -> None:
-    run_rejected(capsys, tmp_path, TINY, r"--refinements must be ≥ 0", extra=("--refinements", "-1"))
+@pytest.mark.parametrize("flag", ["--refine-rounds", "--refinements"])
+def test_negative_refinement_rounds(capsys: pytest.CaptureFixture[str], tmp_path: Path, flag: str) -> None:
+    """The override's value is checked by the task's constructors: their message, naming the flag too."""
+    err = run_rejected(capsys, tmp_path, TINY, r"--refine-rounds: refine\.rounds must be ≥ 0 and refine\.count > 0",
+                       r"got rounds = -1, count = 200", extra=(flag, "-1"))
+    assert len(err.strip().splitlines()) == 1
+
+
+def test_zero_refine_count(capsys: pytest.CaptureFixture[str], tmp_path: Path) -> None:
+    run_rejected(capsys, tmp_path, TINY, r"--refine-count: refine\.rounds must be ≥ 0 and refine\.count > 0",
+                 r"count = 0", extra=("--refine-count", "0"))
+
+
+def test_accuracy_unknown_model_kind(capsys: pytest.CaptureFixture[str]) -> None:
+    rc, _, err = run_cli(capsys, "accuracy", TINY, "--models", "gp,sdkl")
+    assert_bad_input(rc, err, r"--models: model\.kind: unknown model kind 'sdkl'", r"did you mean 's-dkl'")
+
+
+@pytest.mark.parametrize("argv", [
+    ["--model-kind", "f-dkl", "--refine-rounds", "2", "--refine-count", "7"],
+    ["--model", "f-dkl", "--refinements", "2", "--refine-count", "7"],
+])
+def test_run_overrides_and_their_aliases(argv: list[str]) -> None:
+    """The flags named as the task file's keys, and the older names kept as aliases, set the same values."""
+    from dkl2prism.config import load_task
+
+    args = cli.build_parser().parse_args(["run", str(TINY), *argv])
+    task = cli._with_overrides(load_task(TINY), args)
+    assert (task.model.kind, task.refine.rounds, task.refine.count) == ("f-dkl", 2, 7)
+    assert task.problem == load_task(TINY).problem
 
 
 def test_out_is_a_foreign_directory(capsys: pytest.CaptureFixture[str], tmp_path: Path) -> None:
@@ -544,9 +574,33 @@ def test_usage_errors_exit_2(capsys: pytest.CaptureFixture[str]) -> None:
     assert "x.drn does not exist" in capsys.readouterr().err
 
 
-def test_quiet_and_verbose_together_is_bad_input(capsys: pytest.CaptureFixture[str]) -> None:
-    rc, _, err = run_cli(capsys, "--quiet", "--verbose", "run", TINY)
-    assert_bad_input(rc, err, r"--quiet and --verbose")
+@pytest.mark.parametrize("before", [True, False])
+def test_quiet_and_verbose_together_is_bad_input(capsys: pytest.CaptureFixture[str], before: bool) -> None:
+    """Given in one place they are a mutually exclusive group: argparse's usage error (exit 2)."""
+    argv = ["--quiet", "--verbose", "run", str(TINY)] if before else ["run", str(TINY), "--quiet", "--verbose"]
+    with pytest.raises(SystemExit) as exc:
+        main(argv)
+    assert exc.value.code == EXIT_BAD_INPUT
+    assert "argument --verbose: not allowed with argument --quiet" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("command,defaults", [
+    ("validate", ["--cells CELLS      cells to sample (default: 60)", "(default: 200)", "(default: 0)"]),
+    ("accuracy", ["(default: all)", "(default: 100000)"]),
+    ("export", ["(default: all)"]),
+    ("check", ["(default: 1e-06)"]),
+    ("run", ["--model-kind KIND, --model KIND", "--refine-rounds N, --refinements N", "--refine-count K",
+             "default: the task file's value", "task overrides:", "output:"]),
+])
+def test_help_shows_defaults_groups_and_aliases(capsys: pytest.CaptureFixture[str], command: str,
+                                                defaults: list[str]) -> None:
+    with pytest.raises(SystemExit):
+        main([command, "--help"])
+    text = " ".join(capsys.readouterr().out.split())  # argparse wraps lines where the terminal ends
+    for expected in defaults:
+        assert " ".join(expected.split()) in text, expected
+    assert "global options (before or after the command):" in text and "[--quiet | --verbose]" in text
+    assert "(default: None)" not in text and "(default: False)" not in text
 
 
 def test_unwritable_log_is_bad_input(capsys: pytest.CaptureFixture[str], tmp_path: Path) -> None:
