@@ -104,7 +104,7 @@ def _run_in(task: Task, out: Path, rep: Reporter, plots: bool) -> Run:
     if task.data.file is None and not task.system.has_simulator:
         raise ConfigError(f"task '{task.name}' has neither a simulator nor a data file")
     dfa = make_dfa(task)  # cheap, and fails early on a bad formula
-    rd = RunDir.create(out, Path(task.source).read_text() if task.source else "", {"task": task.name})
+    rd = RunDir.create(out, Path(task.source).read_text() if task.source else task.to_toml(), {"task": task.name})
     rd.record_environment()
     if task.system.source:  # keep the system definition with the run, so that it can be validated later
         atomic_write_text(out / Path(task.system.source).name, Path(task.system.source).read_text())
