@@ -3,8 +3,9 @@
 States: the partition's cells 0..N−1, then ``outside`` (N, leaving X) and ``truncated`` (N+1, the lump
 of dropped successors). Both special states are absorbing (one SINK_ACTION self-loop [1, 1]).
 
-Row (q, a), with the mean box [m_lo, m_hi] and posterior-variance box [v_lo, v_hi] of f(x, a) over q and
-total variance s² = v + noise per dimension:
+:func:`build_abstraction` builds it from the posterior bounds (one :class:`~dkl2prism.bounds.PosteriorBounds`,
+arrays (n_actions, n_cells, n)). Row (q, a), with the mean box [m_lo, m_hi] and posterior-variance box
+[v_lo, v_hi] of f(x, a) over q and total variance s² = v + noise per dimension:
 
 - successor cell q': [Π_d min h_d, Π_d max h_d] with h_d the 1-D mass of q' in dimension d
   (the box is a product over dimensions and the per-dimension GPs and noises are independent, so the
@@ -60,6 +61,7 @@ from dataclasses import dataclass, field
 import numpy as np
 from scipy import special
 
+from dkl2prism.bounds.artifact import PosteriorBounds
 from dkl2prism.bounds.transitions import (
     EPS,
     REL_SPECIAL,
@@ -93,7 +95,8 @@ class RowBlock:
 
     Columns refer to the states of a partition with ``n_cells`` cells: cells, then n_cells = outside,
     n_cells + 1 = truncated. ``lump_hi`` is the truncated entry's upper bound per row (0: no lump).
-    The boxes the rows were built from are kept so that a rebuild can tell which rows are reusable.
+    The posterior bounds the rows were built from are kept so that a rebuild can tell which rows are
+    reusable.
     """
 
     cells: np.ndarray  # (C,) int64, ascending
@@ -104,7 +107,7 @@ class RowBlock:
     lo: np.ndarray  # (E,)
     hi: np.ndarray  # (E,)
     lump_hi: np.ndarray  # (C·A,)
-    boxes: np.ndarray  # (A, C, n, 4): mean_lo, mean_hi, var_lo, var_hi
+    bounds: PosteriorBounds  # (A, C, n): the posterior bounds the rows were built from
     noise_var: np.ndarray  # (n,)
     truncation: float
     n_candidates: int  # (row, successor) pairs evaluated
@@ -225,40 +228,27 @@ def _grid_index(partition: Partition) -> _GridIndex:
 # Input checks
 
 
-def _check_inputs(
-    partition: Partition,
-    mean_lo: np.ndarray,
-    mean_hi: np.ndarray,
-    var_lo: np.ndarray,
-    var_hi: np.ndarray,
-    noise_var: np.ndarray,
-    n_rows_cells: int,
-    truncation: float,
-) -> None:
-    n = partition.dim
-    shapes = {a.shape for a in (mean_lo, mean_hi, var_lo, var_hi)}
-    if len(shapes) != 1 or mean_lo.ndim != 3 or mean_lo.shape[1:] != (n_rows_cells, n):
+def _check_bounds(bounds: PosteriorBounds, n_actions: int | None, n_cells: int, n: int, where: str) -> None:
+    """The bounds fit (n_actions, n_cells, n) (any number of actions, at least one, where n_actions is None).
+    Their values need no check here: a PosteriorBounds checks them when it is made (finite, lo <= hi, var >= 0)."""
+    if not isinstance(bounds, PosteriorBounds):
+        raise ImdpError(f"{where} needs the posterior bounds as a dkl2prism.bounds.PosteriorBounds, got "
+                        f"{type(bounds).__name__}")
+    actions = "n_actions" if n_actions is None else str(n_actions)
+    if len(bounds.shape) != 3 or bounds.shape[1:] != (n_cells, n) or (
+            n_actions is not None and bounds.shape[0] != n_actions):
         raise ImdpError(
-            f"mean_lo, mean_hi, var_lo, var_hi must all have shape (n_actions, {n_rows_cells}, {n}) "
-            f"(actions × cells × state dimensions); got {sorted(shapes)}"
+            f"{where}: bounds of shape {bounds.shape} given; the arrays need shape ({actions}, {n_cells}, {n}) "
+            "(actions × cells × state dimensions)"
         )
-    if mean_lo.shape[0] < 1:
+    if bounds.shape[0] < 1:
         raise ImdpError("the abstraction needs at least one action")
-    for name, arr in (("mean_lo", mean_lo), ("mean_hi", mean_hi), ("var_lo", var_lo), ("var_hi", var_hi)):
-        if not np.all(np.isfinite(arr)):
-            where = np.argwhere(~np.isfinite(arr))[0].tolist()
-            raise ImdpError(
-                f"{name} has a non-finite entry at (action, cell, dim) = {where}; the bounds "
-                "stage must give finite bounds"
-            )
-    if np.any(mean_lo > mean_hi):
-        where = np.argwhere(mean_lo > mean_hi)[0].tolist()
-        raise ImdpError(f"mean_lo > mean_hi at (action, cell, dim) = {where}")
-    if np.any(var_lo < 0) or np.any(var_lo > var_hi):
-        where = np.argwhere((var_lo < 0) | (var_lo > var_hi))[0].tolist()
-        raise ImdpError(
-            f"posterior variance bounds need 0 <= var_lo <= var_hi; violated at (action, cell, dim) = {where}"
-        )
+
+
+def _check_inputs(partition: Partition, bounds: PosteriorBounds, noise_var: np.ndarray, n_rows_cells: int,
+                  truncation: float) -> None:
+    n = partition.dim
+    _check_bounds(bounds, None, n_rows_cells, n, "the abstraction")
     if noise_var.shape != (n,) or not np.all(np.isfinite(noise_var)) or np.any(noise_var <= 0):
         raise ImdpError(f"noise_var must be {n} positive finite variances, got {noise_var.tolist()}")
     if not (0.0 <= truncation < 1.0):
@@ -280,17 +270,14 @@ def _reach_factor(truncation: float, n: int) -> float:
 def build_rows(
     partition: Partition,
     cells: np.ndarray | None,
-    mean_lo: np.ndarray,
-    mean_hi: np.ndarray,
-    var_lo: np.ndarray,
-    var_hi: np.ndarray,
+    bounds: PosteriorBounds,
     noise_var: np.ndarray,
     truncation: float = 1e-9,
     progress: Progress | None = None,
 ) -> RowBlock:
     """Interval rows of the given cells (all cells if None) against every cell of ``partition``.
 
-    mean_lo … var_hi: (n_actions, len(cells), n) bounds of the posterior mean and posterior variance
+    bounds: arrays (n_actions, len(cells), n), the bounds of the posterior mean and posterior variance
     of f(x, a) over each of those cells; noise_var (n,) the system noise (total variance = posterior
     + noise). ``progress`` receives a line "transition rows done/total (p %)" after each chunk.
     """
@@ -301,11 +288,9 @@ def build_rows(
     )
     if cell_ids.size and (cell_ids.min() < 0 or cell_ids.max() >= N or np.any(np.diff(cell_ids) <= 0)):
         raise ImdpError(f"cells must be ascending distinct indices in 0..{N - 1}")
-    mean_lo, mean_hi, var_lo, var_hi = (
-        np.asarray(t, dtype=np.float64) for t in (mean_lo, mean_hi, var_lo, var_hi)
-    )
     noise = np.asarray(noise_var, dtype=np.float64).reshape(-1)
-    _check_inputs(partition, mean_lo, mean_hi, var_lo, var_hi, noise, cell_ids.size, float(truncation))
+    _check_inputs(partition, bounds, noise, cell_ids.size, float(truncation))
+    mean_lo, mean_hi, var_lo, var_hi = bounds.mean_lo, bounds.mean_hi, bounds.var_lo, bounds.var_hi
     A = mean_lo.shape[0]
     C = cell_ids.size
     index = _grid_index(partition)
@@ -325,13 +310,13 @@ def build_rows(
     unlisted_hi = _unlisted_bound(index, g0, g1, m_lo, m_hi, s_lo, s_hi)
 
     lens = g1 - g0 + 1
-    bounds = _chunk_bounds(lens, index.max_count, CHUNK_PAIRS)
+    row_edges = _chunk_bounds(lens, index.max_count, CHUNK_PAIRS)
     # one list per field, so that each can be joined and freed in turn (peak: the result + one field)
     parts: tuple[list[np.ndarray], ...] = ([], [], [], [], [])  # counts, col, lo, hi, lump_hi
     n_candidates = 0
     n_dropped = 0
     n_kept = 0
-    for r0, r1 in zip(bounds[:-1], bounds[1:]):  # loop over chunks of rows, not over cells
+    for r0, r1 in zip(row_edges[:-1], row_edges[1:]):  # loop over chunks of rows, not over cells
         sl = slice(int(r0), int(r1))
         piece, n_cand, n_drop = _rows_chunk(
             index,
@@ -363,7 +348,6 @@ def build_rows(
         col = np.zeros(0, dtype=np.int64)
         lo = hi = lump_hi = np.zeros(0)
     row_ptr = np.concatenate([[0], np.cumsum(counts)]).astype(np.int64)
-    boxes = np.stack([mean_lo, mean_hi, var_lo, var_hi], axis=-1)
     return RowBlock(
         cells=cell_ids,
         n_actions=A,
@@ -373,7 +357,7 @@ def build_rows(
         lo=lo,
         hi=hi,
         lump_hi=lump_hi,
-        boxes=boxes,
+        bounds=bounds,
         noise_var=noise,
         truncation=float(truncation),
         n_candidates=n_candidates,
@@ -749,7 +733,7 @@ def merge_blocks(blocks: Sequence[RowBlock]) -> RowBlock:
         lo=lo,
         hi=hi,
         lump_hi=np.concatenate([b.lump_hi for b in blocks])[row_order],
-        boxes=np.concatenate([b.boxes for b in blocks], axis=1)[:, order],
+        bounds=PosteriorBounds.concat([b.bounds for b in blocks]).take(order),
         noise_var=blocks[0].noise_var,
         truncation=max(b.truncation for b in blocks),
         n_candidates=sum(b.n_candidates for b in blocks),
@@ -770,10 +754,7 @@ def rebuild_after_split(
     old: RowBlock,
     partition: Partition,
     parent: np.ndarray,
-    mean_lo: np.ndarray,
-    mean_hi: np.ndarray,
-    var_lo: np.ndarray,
-    var_hi: np.ndarray,
+    bounds: PosteriorBounds,
     noise_var: np.ndarray,
     truncation: float = 1e-9,
     progress: Progress | None = None,
@@ -781,8 +762,8 @@ def rebuild_after_split(
 ) -> RowBlock:
     """Rows of a refined partition, reusing the old rows where that is exact.
 
-    ``partition, parent = old_partition.split(...)``; mean_lo … var_hi are the boxes of the NEW
-    partition's cells, (n_actions, N_new, n). A row of an unsplit cell is reused (columns renumbered)
+    ``partition, parent = old_partition.split(...)``; ``bounds`` are the posterior bounds over the NEW
+    partition's cells, arrays (n_actions, N_new, n). A row of an unsplit cell is reused (columns renumbered)
     when its box, noise and truncation are unchanged and none of its kept successors was split; every
     other row is recomputed. When the reusable rows hold less than ``min_reuse_share`` of the old
     transitions, all rows are recomputed instead: renumbering and merging then cost more than they save
@@ -803,11 +784,7 @@ def rebuild_after_split(
     unsplit_new = np.flatnonzero(~split_old[parent])
     new_of_old[parent[unsplit_new]] = unsplit_new
     new_of_old[N_old], new_of_old[N_old + 1] = N_new, N_new + 1
-    boxes_new = np.stack(
-        [np.asarray(t, dtype=np.float64) for t in (mean_lo, mean_hi, var_lo, var_hi)], axis=-1
-    )
-    if boxes_new.shape[:2] != (A, N_new):
-        raise ImdpError(f"mean/variance bounds must have shape ({A}, {N_new}, n) for the refined partition")
+    _check_bounds(bounds, A, N_new, partition.dim, "rebuild_after_split (the refined partition)")
     same_setup = (
         np.array_equal(np.asarray(noise_var, dtype=np.float64).reshape(-1), old.noise_var)
         and float(truncation) == old.truncation
@@ -821,7 +798,7 @@ def rebuild_after_split(
     reuse_row = np.zeros((N_new, A), dtype=bool)
     if same_setup and unsplit_new.size:
         po = parent[unsplit_new]
-        same_box = np.all(old.boxes[:, po] == boxes_new[:, unsplit_new], axis=(2, 3)).T  # (cells, A)
+        same_box = _same_bounds(old.bounds.take(po), bounds.take(unsplit_new)).T  # (cells, A)
         reuse_row[unsplit_new] = same_box & ~touches.reshape(N_old, A)[po]
     reuse_cell = reuse_row.all(axis=1)  # reuse whole cells (all actions) to keep blocks cell-aligned
     recompute = np.flatnonzero(~reuse_cell)
@@ -856,7 +833,7 @@ def rebuild_after_split(
                 lo=lo[o],
                 hi=hi[o],
                 lump_hi=old.lump_hi[old_rows],
-                boxes=boxes_new[:, keep_new],
+                bounds=bounds.take(keep_new),
                 noise_var=old.noise_var,
                 truncation=old.truncation,
                 n_candidates=0,
@@ -865,40 +842,26 @@ def rebuild_after_split(
             )
         )
     if recompute.size:
-        sub = boxes_new[:, recompute]  # (A, C, n, 4)
-        blocks.append(
-            build_rows(
-                partition,
-                recompute,
-                sub[..., 0],
-                sub[..., 1],
-                sub[..., 2],
-                sub[..., 3],
-                noise_var,
-                truncation,
-                progress,
-            )
-        )
+        blocks.append(build_rows(partition, recompute, bounds.take(recompute), noise_var, truncation, progress))
     return merge_blocks(blocks)
 
 
-def rows_of_imdp(
-    imdp: IMDP,
-    mean_lo: np.ndarray,
-    mean_hi: np.ndarray,
-    var_lo: np.ndarray,
-    var_hi: np.ndarray,
-    noise_var: np.ndarray,
-    truncation: float,
-) -> RowBlock:
-    """The :class:`RowBlock` an IMDP of :func:`assemble_imdp` was made from, given the boxes it was built
-    from ((n_actions, n_cells, n) each) and its noise and truncation: a stored round's rows for
+def _same_bounds(a: PosteriorBounds, b: PosteriorBounds) -> np.ndarray:
+    """(n_actions, n_cells): whether all four bounds of a (action, cell) pair are equal in a and b."""
+    same = np.ones(a.shape[:2], dtype=bool)
+    for x, y in zip(a.to_arrays().values(), b.to_arrays().values()):
+        same &= np.all(x == y, axis=2)
+    return same
+
+
+def rows_of_imdp(imdp: IMDP, bounds: PosteriorBounds, noise_var: np.ndarray, truncation: float) -> RowBlock:
+    """The :class:`RowBlock` an IMDP of :func:`assemble_imdp` was made from, given the posterior bounds it
+    was built from (arrays (n_actions, n_cells, n)) and its noise and truncation: a stored round's rows for
     :func:`rebuild_after_split`. The cells' rows are the IMDP's first n_cells·A rows, in the same order."""
     N = imdp.n_cells
     A = len(imdp.action_names)
-    boxes = np.stack([np.asarray(t, dtype=np.float64) for t in (mean_lo, mean_hi, var_lo, var_hi)], axis=-1)
-    if boxes.shape[:2] != (A, N):
-        raise ImdpError(f"rows_of_imdp: boxes of shape {boxes.shape[:3]} given for {A} actions × {N} cells")
+    n = imdp.cell_lower.shape[1] if imdp.cell_lower is not None else bounds.shape[-1]
+    _check_bounds(bounds, A, N, n, "rows_of_imdp")
     expect_group = np.arange(N + 1, dtype=np.int64) * A
     if (imdp.special_states != {OUTSIDE: N, TRUNCATED: N + 1} or imdp.n_states != N + 2
             or not np.array_equal(imdp.row_group[: N + 1], expect_group)
@@ -914,7 +877,7 @@ def rows_of_imdp(
     return RowBlock(
         # views, not copies: a rebuild only reads the old rows (5D: 32 M entries, 0.8 GB)
         cells=np.arange(N, dtype=np.int64), n_actions=A, n_cells=N, row_ptr=imdp.row_ptr[: R + 1],
-        col=col, lo=imdp.lo[:E], hi=imdp.hi[:E], lump_hi=lump_hi, boxes=boxes,
+        col=col, lo=imdp.lo[:E], hi=imdp.hi[:E], lump_hi=lump_hi, bounds=bounds,
         noise_var=np.asarray(noise_var, dtype=np.float64).reshape(-1), truncation=float(truncation),
         n_candidates=0, n_dropped=0, seconds=0.0,
     )
@@ -972,40 +935,21 @@ class Abstraction:
 
 def build_abstraction(
     partition: Partition,
-    mean_lo: np.ndarray,
-    mean_hi: np.ndarray,
-    var_lo: np.ndarray,
-    var_hi: np.ndarray,
+    bounds: PosteriorBounds,
     noise_var: np.ndarray,
     action_names: Sequence[str],
     truncation: float = 1e-9,
     progress: Progress | None = None,
 ) -> Abstraction:
+    """The IMDP abstraction of the learned model over ``partition`` (see the module docstring), with the rows
+    it came from and an :class:`AbstractionReport` (transitions, time).
+
+    bounds: arrays (n_actions, n_cells, n), the bounds of the posterior mean and posterior variance of
+    f(x, a) over each cell; noise_var (n,) the noise variances.
+    """
     t0 = time.perf_counter()
-    block = build_rows(partition, None, mean_lo, mean_hi, var_lo, var_hi, noise_var, truncation, progress)
+    block = build_rows(partition, None, bounds, noise_var, truncation, progress)
     imdp = assemble_imdp(partition, block, action_names)
     report = AbstractionReport.of(block, imdp.n_states)
     report = dataclasses.replace(report, seconds=time.perf_counter() - t0)  # rows + assembly + checks
     return Abstraction(imdp=imdp, rows=block, report=report)
-
-
-def build_imdp(
-    partition: Partition,
-    mean_lo: np.ndarray,
-    mean_hi: np.ndarray,
-    var_lo: np.ndarray,
-    var_hi: np.ndarray,
-    noise_var: np.ndarray,
-    action_names: Sequence[str],
-    truncation: float = 1e-9,
-    progress: Progress | None = None,
-) -> IMDP:
-    """The IMDP abstraction of the learned model over ``partition`` (see the module docstring).
-
-    mean_lo … var_hi: (n_actions, n_cells, n) bounds of the posterior mean and posterior variance of
-    f(x, a) over each cell; noise_var (n,) the noise variances. Use :func:`build_abstraction` to get the
-    rows and an :class:`AbstractionReport` (transitions, time) too.
-    """
-    return build_abstraction(
-        partition, mean_lo, mean_hi, var_lo, var_hi, noise_var, action_names, truncation, progress
-    ).imdp
