@@ -8,12 +8,11 @@ one setting changed) recomputes only what changed.
 
 from __future__ import annotations
 
-import dataclasses
 import json
 import time
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
@@ -26,6 +25,9 @@ from dkl2prism.partition import Partition
 from dkl2prism.report import Reporter
 from dkl2prism.strategy import NO_ACTION, StrategyTables
 
+if TYPE_CHECKING:
+    from dkl2prism.bounds import PosteriorBounds
+
 SUMMARY_FIELDS = ("states", "actions", "transitions", "product_states", "q_yes", "q_no", "q_maybe")
 
 
@@ -34,36 +36,12 @@ SUMMARY_FIELDS = ("states", "actions", "transitions", "product_states", "q_yes",
 
 
 @dataclass(frozen=True)
-class CellBounds:
-    """Posterior mean/variance bounds of f(x, a) over every cell: arrays (n_actions, n_cells, n)."""
-
-    mean_lo: np.ndarray
-    mean_hi: np.ndarray
-    var_lo: np.ndarray
-    var_hi: np.ndarray
-
-    def take(self, cells: np.ndarray) -> CellBounds:
-        return CellBounds(*(getattr(self, f.name)[:, cells] for f in dataclasses.fields(self)))
-
-    @staticmethod
-    def concat(parts: list[CellBounds]) -> CellBounds:
-        return CellBounds(
-            *(np.concatenate([getattr(p, f.name) for p in parts], axis=1) for f in dataclasses.fields(CellBounds))
-        )
-
-    @staticmethod
-    def of_actions(parts: list[Any]) -> CellBounds:
-        """From one PosteriorBoxBounds (arrays (n_cells, n)) per action, in action order."""
-        return CellBounds(*(np.stack([getattr(p, f.name) for p in parts]) for f in dataclasses.fields(CellBounds)))
-
-
-@dataclass(frozen=True)
 class Round:
     """One abstraction + synthesis round (the initial one, then one per refinement)."""
 
     index: int
     partition: Partition
-    cell_bounds: CellBounds
+    cell_bounds: PosteriorBounds  # arrays (n_actions, n_cells, n)
     relaxations: tuple[Any, ...] | None  # per action LinearRelaxation (None for the GP)
     imdp: IMDP
     tables: StrategyTables
@@ -117,8 +95,8 @@ def relax(model: Any, partition: Partition, progress: Any = None,
 
 
 def bound_posteriors(model: Any, partition: Partition, relaxations: tuple[Any, ...] | None,
-                     progress: Any = None) -> CellBounds:
-    from dkl2prism.bounds.kernel import action_posterior_bounds
+                     progress: Any = None) -> PosteriorBounds:
+    from dkl2prism.bounds import PosteriorBounds, action_posterior_bounds
 
     parts = []
     for a, ap in enumerate(model.actions):
@@ -126,22 +104,22 @@ def bound_posteriors(model: Any, partition: Partition, relaxations: tuple[Any, .
         parts.append(action_posterior_bounds(ap, partition.lower, partition.upper, relaxation=r))
         if progress is not None:
             progress(f"{a + 1}/{len(model.actions)} actions")
-    return CellBounds.of_actions(parts)
+    return PosteriorBounds.stack(parts)
 
 
-def abstract(task: Task, partition: Partition, cb: CellBounds, rep: Reporter) -> IMDP:
-    from dkl2prism.abstraction import build_imdp
+def abstract(task: Task, partition: Partition, cb: PosteriorBounds, rep: Reporter) -> IMDP:
+    from dkl2prism.abstraction import build_abstraction
 
-    return build_imdp(
-        partition, cb.mean_lo, cb.mean_hi, cb.var_lo, cb.var_hi, task.system.noise_var,
+    return build_abstraction(
+        partition, cb, task.system.noise_var,
         task.system.action_names, truncation=task.abstraction.truncation, progress=rep.progress("transitions"),
-    )
+    ).imdp
 
 
 REUSE_MIN_SHARE = 0.5  # reuse a refined round's rows only when they hold half the old transitions or more
 
 
-def abstract_refined(task: Task, partition: Partition, cb: CellBounds, prev: Round, parent: np.ndarray,
+def abstract_refined(task: Task, partition: Partition, cb: PosteriorBounds, prev: Round, parent: np.ndarray,
                      rep: Reporter) -> IMDP:
     """The IMDP of a refined partition from the previous round's: the rows of an unsplit cell whose box is
     unchanged and none of whose successors was split are the previous rows, renumbered (the same numbers a
@@ -151,9 +129,8 @@ def abstract_refined(task: Task, partition: Partition, cb: CellBounds, prev: Rou
     from dkl2prism.abstraction.builder import MAX_TRANSITIONS
 
     noise, truncation = task.system.noise_var, task.abstraction.truncation
-    pb = prev.cell_bounds
-    old = rows_of_imdp(prev.imdp, pb.mean_lo, pb.mean_hi, pb.var_lo, pb.var_hi, noise, truncation)
-    block = rebuild_after_split(old, partition, parent, cb.mean_lo, cb.mean_hi, cb.var_lo, cb.var_hi, noise,
+    old = rows_of_imdp(prev.imdp, prev.cell_bounds, noise, truncation)
+    block = rebuild_after_split(old, partition, parent, cb, noise,
                                 truncation, rep.progress("transitions"), min_reuse_share=REUSE_MIN_SHARE)
     del old
     if block.n_transitions > MAX_TRANSITIONS:

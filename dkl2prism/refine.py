@@ -219,8 +219,8 @@ def bounds_for_refined(model: Any, prev: Any, plan: RefinementPlan,
                        pieces: tuple[int, ...] | None = None) -> tuple[Any, Any]:
     """Relaxations and posterior bounds on the refined partition, recomputing only the new cells (their
     relaxation on ``pieces`` sub-boxes per dimension, :func:`child_relaxation`)."""
+    from dkl2prism.bounds import PosteriorBounds
     from dkl2prism.bounds.crown import LinearRelaxation
-    from dkl2prism.pipeline import CellBounds
 
     P = plan.partition
     kept = np.arange(plan.n_kept)
@@ -231,7 +231,7 @@ def bounds_for_refined(model: Any, prev: Any, plan: RefinementPlan,
         # kept cells are their own parents: their relaxation is the parent's, restricted to itself
         kept_relax = tuple(r.on_boxes(plan.parent[kept], P.lower[kept], P.upper[kept]) for r in prev.relaxations)
         relaxations = tuple(LinearRelaxation.concat([k, rn]) for k, rn in zip(kept_relax, relax_new))
-    cb = CellBounds.concat([prev.cell_bounds.take(plan.parent[kept]), new_cb])
+    cb = PosteriorBounds.concat([prev.cell_bounds.take(plan.parent[kept]), new_cb])
     return relaxations, cb
 
 # ---------------------------------------------------------------------------------------------------
@@ -260,17 +260,16 @@ def halves(P: Partition, cells: np.ndarray, dims: np.ndarray) -> tuple[np.ndarra
 
 def box_bounds(model: Any, prev: Any, parent: np.ndarray, lo: np.ndarray, hi: np.ndarray,
                pieces: tuple[int, ...] | None = None) -> tuple[Any, Any]:
-    """(relaxations or None, CellBounds) over boxes inside cells ``parent`` of prev's partition, as for a
+    """(relaxations or None, PosteriorBounds) over boxes inside cells ``parent`` of prev's partition, as for a
     refined cell (:func:`child_relaxation` with ``pieces`` sub-boxes per dimension; the look-ahead passes
     none: one box each). Used by the refinement itself and by the look-ahead."""
-    from dkl2prism.bounds.kernel import action_posterior_bounds
-    from dkl2prism.pipeline import CellBounds
+    from dkl2prism.bounds import PosteriorBounds, action_posterior_bounds
 
     relax = None if prev.relaxations is None else tuple(
         child_relaxation(r, ap, parent, lo, hi, pieces) for r, ap in zip(prev.relaxations, model.actions))
     parts = [action_posterior_bounds(ap, lo, hi, relaxation=None if relax is None else relax[a])
              for a, ap in enumerate(model.actions)]
-    return relax, CellBounds.of_actions(parts)
+    return relax, PosteriorBounds.stack(parts)
 
 
 def _resolve(row_ptr: np.ndarray, lo: np.ndarray, hi: np.ndarray, v: np.ndarray, nature_min: bool) -> np.ndarray:
@@ -333,8 +332,7 @@ def one_step_values(round_: Any, child_model: ChildModel, parent: np.ndarray, lo
     for c0 in range(0, len(parent), N):  # build_rows takes at most N boxes at once
         sl = slice(c0, min(c0 + N, len(parent)))
         C = sl.stop - sl.start
-        block = build_rows(P, np.arange(C), cb.mean_lo[:, sl], cb.mean_hi[:, sl], cb.var_lo[:, sl],
-                           cb.var_hi[:, sl], child_model.noise_var, child_model.truncation)
+        block = build_rows(P, np.arange(C), cb.take(sl), child_model.noise_var, child_model.truncation)
         entry_row = np.repeat(np.arange(block.n_rows), np.diff(block.row_ptr))
         src_state = s0[sl][entry_row // A]
         col = block.col

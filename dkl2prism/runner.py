@@ -315,16 +315,18 @@ def _abstract_and_solve(task: Task, rd: Any, rep: Reporter, model: Any, partitio
                                               f"{partition.n_cells} cells",
                                 lambda: pl.relax(model, partition, rep.progress("relaxation"), pieces))
             rd.save_stage("relaxation", relax_key, *_relaxations_to_arrays(relaxations))
-        cb_key = _hash("posterior", relax_key, _code_digest("bounds/kernel.py", "learning/posterior.py"))
+        cb_key = _hash("posterior", relax_key, _code_digest("bounds", "learning/posterior.py"))
         if rd.has_stage("posterior", cb_key):
             with rep.stage("posterior_bounds", "posterior mean/variance bounds", cached=True):
+                from dkl2prism.bounds import PosteriorBounds
+
                 arrays, _ = rd.load_stage("posterior", cb_key)
-                cb = pl.CellBounds(**arrays)
+                cb = PosteriorBounds.from_arrays(arrays)
             timings["posterior_bounds"] = 0.0
         else:
             cb = timed("posterior_bounds", "posterior mean/variance bounds", lambda: pl.bound_posteriors(
                 model, partition, relaxations, rep.progress("posterior bounds")))
-            rd.save_stage("posterior", cb_key, dataclasses.asdict(cb), {})
+            rd.save_stage("posterior", cb_key, cb.to_arrays(), {})
     else:
         from dkl2prism.refine import bounds_for_refined
 
