@@ -23,8 +23,8 @@ import numpy as np
 import torch
 from torch import nn
 
+from dkl2prism.bounds import BranchAndBound, action_posterior_bounds
 from dkl2prism.bounds.crown import relax_network
-from dkl2prism.bounds.kernel import BranchAndBound, action_posterior_bounds
 from dkl2prism.config import load_task
 from dkl2prism.learning.posterior import ActionPosterior, DimPosterior, network_forward
 from dkl2prism.partition.partition import grid_partition

@@ -23,6 +23,7 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from dkl2prism.abstraction import build_abstraction  # noqa: E402
+from dkl2prism.bounds import PosteriorBounds  # noqa: E402
 from dkl2prism.config import load_task  # noqa: E402
 from dkl2prism.partition import grid_partition  # noqa: E402
 
@@ -62,9 +63,8 @@ def main() -> None:
     if args.tracemalloc:
         tracemalloc.start()
     t0 = time.perf_counter()
-    ab = build_abstraction(
-        part, mlo, mhi, vlo, vhi, task.system.noise_var, task.system.action_names, truncation=args.truncation
-    )
+    bounds = PosteriorBounds(mlo, mhi, vlo, vhi)
+    ab = build_abstraction(part, bounds, task.system.noise_var, task.system.action_names, truncation=args.truncation)
     wall = time.perf_counter() - t0
     peak_heap = tracemalloc.get_traced_memory()[1] / 2**20 if args.tracemalloc else float("nan")
     rss1 = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024

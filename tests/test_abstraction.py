@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from collections.abc import Callable
+from typing import Any
 
 import numpy as np
 import pytest
@@ -14,25 +15,25 @@ from dkl2prism.abstraction import (
     TRUNCATED,
     assemble_imdp,
     build_abstraction,
-    build_imdp,
     build_rows,
     rebuild_after_split,
     rows_of_imdp,
 )
 from dkl2prism.abstraction.builder import _make_room
+from dkl2prism.bounds import PosteriorBounds
 from dkl2prism.bounds.transitions import TINY
-from dkl2prism.errors import ImdpError
+from dkl2prism.errors import DataError, ImdpError
 from dkl2prism.imdp import IMDP, SINK_ACTION
 from dkl2prism.imdp.rounding import room_below_one as _room
 from dkl2prism.partition import Partition, grid_partition
 from dkl2prism.systems import Box
 
-Boxes = tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]  # mean_lo, mean_hi, var_lo, var_hi
+Boxes = PosteriorBounds  # arrays (n_actions, n_cells, n)
 
 
-def sub(boxes: Boxes, idx: np.ndarray | slice) -> Boxes:
-    """The boxes of a subset (or re-indexing) of the cells."""
-    return (boxes[0][:, idx], boxes[1][:, idx], boxes[2][:, idx], boxes[3][:, idx])
+def imdp_of(partition: Partition, boxes: Boxes, noise: np.ndarray, names: list[str], **kw: Any) -> IMDP:
+    """The IMDP of build_abstraction."""
+    return build_abstraction(partition, boxes, noise, names, **kw).imdp
 
 
 def mass_1d(a: np.ndarray, b: np.ndarray, m: np.ndarray, s: np.ndarray) -> np.ndarray:
@@ -71,13 +72,13 @@ def made_up_boxes(
     mean_hi[:, ::7] = mean_lo[:, ::7]  # some point boxes
     var_lo = var_scale * rng.uniform(0.0, 2.0, mean_lo.shape)
     var_hi = var_lo * rng.uniform(1.0, 4.0, mean_lo.shape) + var_scale * rng.uniform(0, 1, mean_lo.shape)
-    return mean_lo, mean_hi, var_lo, var_hi
+    return PosteriorBounds(mean_lo, mean_hi, var_lo, var_hi)
 
 
 def sample_row_boxes(
     boxes: Boxes, a: int, q: int, noise: np.ndarray, K: int, rng: np.random.Generator
 ) -> tuple[np.ndarray, np.ndarray]:
-    mean_lo, mean_hi, var_lo, var_hi = (t[a, q] for t in boxes)
+    mean_lo, mean_hi, var_lo, var_hi = (t[a, q] for t in boxes.to_arrays().values())
     n = mean_lo.shape[0]
     u = rng.uniform(size=(K, n))
     w = rng.uniform(size=(K, n))
@@ -98,7 +99,7 @@ def assert_rows_sound(
 ) -> dict[str, int]:
     """Every sampled true distribution lies in its row (kept cells, outside) or maps into it (the lump)."""
     N = partition.n_cells
-    A = boxes[0].shape[0]
+    A = boxes.shape[0]
     stats_ = {"rows": 0, "lumps": 0, "dropped_cells": 0}
     for q in range(N):
         for a in range(A):
@@ -175,7 +176,7 @@ def test_small_grid_rows_contain_the_truth(small_grid: Partition) -> None:
     rng = np.random.default_rng(10)
     boxes = made_up_boxes(small_grid, 3, rng)
     noise = np.array([1e-3, 2e-3])
-    ab = build_abstraction(small_grid, *boxes, noise, ["a0", "a1", "a2"])
+    ab = build_abstraction(small_grid, boxes, noise, ["a0", "a1", "a2"])
     assert_structure(ab.imdp, small_grid, 3)
     st = assert_rows_sound(ab.imdp, small_grid, boxes, noise, 40, rng)
     assert st["rows"] == 3 * small_grid.n_cells and st["lumps"] > 0
@@ -189,7 +190,7 @@ def test_high_truncation_lumps_soundly(small_grid: Partition) -> None:
     rng = np.random.default_rng(11)
     boxes = made_up_boxes(small_grid, 2, rng, var_scale=1e-2)
     noise = np.array([1e-2, 1e-2])
-    imdp = build_imdp(small_grid, *boxes, noise, ["a", "b"], truncation=1e-3)
+    imdp = imdp_of(small_grid, boxes, noise, ["a", "b"], truncation=1e-3)
     assert_structure(imdp, small_grid, 2)
     st = assert_rows_sound(imdp, small_grid, boxes, noise, 40, rng)
     assert st["dropped_cells"] > 100  # many successors really were dropped into the lump
@@ -201,7 +202,7 @@ def test_reach_box_smaller_than_X_bounds_unlisted_cells() -> None:
     rng = np.random.default_rng(12)
     boxes = made_up_boxes(part, 2, rng, var_scale=2e-4)
     noise = np.array([1e-4, 1e-4])
-    ab = build_abstraction(part, *boxes, noise, ["a", "b"])
+    ab = build_abstraction(part, boxes, noise, ["a", "b"])
     assert_structure(ab.imdp, part, 2)
     assert ab.rows.n_candidates < 0.3 * part.n_cells * 2 * part.n_cells  # sparse enumeration
     st = assert_rows_sound(ab.imdp, part, boxes, noise, 12, rng)
@@ -214,7 +215,7 @@ def test_rows_without_lump_when_nothing_is_dropped() -> None:
     rng = np.random.default_rng(13)
     boxes = made_up_boxes(part, 2, rng, var_scale=0.1)
     noise = np.array([0.1, 0.1])
-    imdp = build_imdp(part, *boxes, noise, ["a", "b"], truncation=0.0)
+    imdp = imdp_of(part, boxes, noise, ["a", "b"], truncation=0.0)
     assert_structure(imdp, part, 2)
     assert not np.any(imdp.col[: imdp.row_ptr[part.n_cells * 2]] == part.n_cells + 1)  # no lump entries
     st = assert_rows_sound(imdp, part, boxes, noise, 60, rng)
@@ -226,14 +227,14 @@ def test_refined_partition_and_rebuild(small_grid: Partition) -> None:
     A = 2
     boxes = made_up_boxes(small_grid, A, rng)
     noise = np.array([1e-3, 1e-3])
-    old = build_rows(small_grid, None, *boxes, noise)
+    old = build_rows(small_grid, None, boxes, noise)
     split_cells = np.array([5, 6, 17])
     refined, parent = small_grid.split(split_cells, np.array([0, 1, 0]))
     refined2, parent2 = refined.split(np.array([refined.n_cells - 1, 0]), np.array([1, 0]))  # quarters too
     # the new partition's boxes: children inherit (a superset of) the parent's box
-    boxes1 = sub(boxes, parent)
-    new = rebuild_after_split(old, refined, parent, *boxes1, noise)
-    fresh = build_rows(refined, None, *boxes1, noise)
+    boxes1 = boxes.take(parent)
+    new = rebuild_after_split(old, refined, parent, boxes1, noise)
+    fresh = build_rows(refined, None, boxes1, noise)
     imdp = assemble_imdp(refined, new, ["a", "b"])
     assert_structure(imdp, refined, A)
     assert_rows_sound(imdp, refined, boxes1, noise, 20, rng)
@@ -251,8 +252,8 @@ def test_refined_partition_and_rebuild(small_grid: Partition) -> None:
     assert same > new.n_rows // 2
     assert new.n_candidates < fresh.n_candidates  # some rows were reused, not recomputed
     # a second refinement (cells of three sizes), from the rebuilt block
-    boxes2 = sub(boxes1, parent2)
-    newer = rebuild_after_split(new, refined2, parent2, *boxes2, noise)
+    boxes2 = boxes1.take(parent2)
+    newer = rebuild_after_split(new, refined2, parent2, boxes2, noise)
     imdp2 = assemble_imdp(refined2, newer, ["a", "b"])
     assert_structure(imdp2, refined2, A)
     assert_rows_sound(imdp2, refined2, boxes2, noise, 15, rng)
@@ -264,39 +265,43 @@ def test_rows_of_imdp_round_trip_and_rebuild_from_a_stored_imdp(small_grid: Part
     rng = np.random.default_rng(21)
     boxes = made_up_boxes(small_grid, 2, rng)
     noise = np.array([1e-3, 2e-3])
-    ab = build_abstraction(small_grid, *boxes, noise, ["a", "b"], truncation=1e-6)
-    back = rows_of_imdp(ab.imdp, *boxes, noise, 1e-6)
-    for name in ("cells", "row_ptr", "col", "lo", "hi", "lump_hi", "boxes", "noise_var"):
+    ab = build_abstraction(small_grid, boxes, noise, ["a", "b"], truncation=1e-6)
+    back = rows_of_imdp(ab.imdp, boxes, noise, 1e-6)
+    for name in ("cells", "row_ptr", "col", "lo", "hi", "lump_hi", "noise_var"):
         np.testing.assert_array_equal(getattr(back, name), getattr(ab.rows, name), err_msg=name)
+    for name, arr in back.bounds.to_arrays().items():
+        np.testing.assert_array_equal(arr, ab.rows.bounds.to_arrays()[name], err_msg=name)
     assert back.truncation == ab.rows.truncation and back.n_actions == 2
     refined, parent = small_grid.split(np.array([2, 9]), np.array([1, 0]))
-    boxes1 = sub(boxes, parent)
-    from_rows = rebuild_after_split(ab.rows, refined, parent, *boxes1, noise, 1e-6)
-    from_imdp = rebuild_after_split(back, refined, parent, *boxes1, noise, 1e-6)
+    boxes1 = boxes.take(parent)
+    from_rows = rebuild_after_split(ab.rows, refined, parent, boxes1, noise, 1e-6)
+    from_imdp = rebuild_after_split(back, refined, parent, boxes1, noise, 1e-6)
     for name in ("row_ptr", "col", "lo", "hi", "lump_hi"):
         np.testing.assert_array_equal(getattr(from_imdp, name), getattr(from_rows, name), err_msg=name)
     imdp = assemble_imdp(refined, from_imdp, ["a", "b"])
     assert_rows_sound(imdp, refined, boxes1, noise, 15, rng)
     # too little to reuse: every row is recomputed, exactly as a fresh build
-    everything = rebuild_after_split(back, refined, parent, *boxes1, noise, 1e-6, min_reuse_share=1.01)
-    fresh = build_rows(refined, None, *boxes1, noise, 1e-6)
+    everything = rebuild_after_split(back, refined, parent, boxes1, noise, 1e-6, min_reuse_share=1.01)
+    fresh = build_rows(refined, None, boxes1, noise, 1e-6)
     for name in ("row_ptr", "col", "lo", "hi", "lump_hi"):
         np.testing.assert_array_equal(getattr(everything, name), getattr(fresh, name), err_msg=name)
     assert from_imdp.n_candidates < everything.n_candidates
-    with pytest.raises(ImdpError, match="boxes of shape"):
-        rows_of_imdp(ab.imdp, *sub(boxes, slice(0, 3)), noise, 1e-6)
+    with pytest.raises(ImdpError, match="bounds of shape"):
+        rows_of_imdp(ab.imdp, boxes.take(slice(0, 3)), noise, 1e-6)
+    with pytest.raises(ImdpError, match="bounds of shape"):
+        rebuild_after_split(back, refined, parent, boxes, noise, 1e-6)  # the old partition's bounds
 
 
 def test_rebuild_recomputes_rows_whose_box_changed(small_grid: Partition) -> None:
     rng = np.random.default_rng(15)
     boxes = made_up_boxes(small_grid, 2, rng)
     noise = np.array([1e-3, 1e-3])
-    old = build_rows(small_grid, None, *boxes, noise)
+    old = build_rows(small_grid, None, boxes, noise)
     refined, parent = small_grid.split(np.array([3]), np.array([0]))
-    boxes1 = sub(boxes, parent)
-    boxes1[1][:, 0] += 0.05  # the refiner tightened/changed the box of an unsplit cell (a copy: fancy index)
-    new = rebuild_after_split(old, refined, parent, *boxes1, noise)
-    fresh = build_rows(refined, None, *boxes1, noise)
+    boxes1 = boxes.take(parent)
+    boxes1.mean_hi[:, 0] += 0.05  # the refiner tightened/changed the box of an unsplit cell (a copy: fancy index)
+    new = rebuild_after_split(old, refined, parent, boxes1, noise)
+    fresh = build_rows(refined, None, boxes1, noise)
     np.testing.assert_array_equal(new.row_ptr[: 2 + 1] - new.row_ptr[0], fresh.row_ptr[: 2 + 1])
     np.testing.assert_array_equal(new.hi[: new.row_ptr[2]], fresh.hi[: fresh.row_ptr[2]])
 
@@ -321,9 +326,9 @@ def test_build_rows_on_a_subset_matches_the_full_build(small_grid: Partition) ->
     rng = np.random.default_rng(16)
     boxes = made_up_boxes(small_grid, 2, rng)
     noise = np.array([1e-3, 1e-3])
-    full = build_rows(small_grid, None, *boxes, noise)
+    full = build_rows(small_grid, None, boxes, noise)
     cells = np.array([1, 4, 9])
-    part = build_rows(small_grid, cells, *sub(boxes, cells), noise)
+    part = build_rows(small_grid, cells, boxes.take(cells), noise)
     for i, q in enumerate(cells):
         for a in range(2):
             r, rp = q * 2 + a, i * 2 + a
@@ -338,41 +343,49 @@ def test_progress_is_reported(small_grid: Partition) -> None:
     rng = np.random.default_rng(17)
     boxes = made_up_boxes(small_grid, 2, rng)
     calls: list[str] = []
-    build_imdp(small_grid, *boxes, np.array([1e-3, 1e-3]), ["a", "b"], progress=calls.append)
+    imdp_of(small_grid, boxes, np.array([1e-3, 1e-3]), ["a", "b"], progress=calls.append)
     R = 2 * small_grid.n_cells
     assert calls and calls[-1] == f"transition rows {R}/{R} (100 %)"
 
 
+Arrays = tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]
+
+
 @pytest.mark.parametrize(
-    "change, words",
+    "change, error, words",
     [
-        (lambda b: (b[0][:, :3], b[1], b[2], b[3]), "shape"),
-        (lambda b: (b[0], b[0] - 1.0, b[2], b[3]), "mean_lo > mean_hi"),
-        (lambda b: (b[0] * np.nan, b[1], b[2], b[3]), "non-finite"),
-        (lambda b: (b[0], b[1], b[2] - 1.0, b[3]), "var_lo"),
-        (lambda b: (b[0], b[1], b[3] + 1.0, b[3]), "var_lo <= var_hi"),
+        (lambda b: (b[0][:, :3], b[1], b[2], b[3]), DataError, "one shape"),
+        (lambda b: (b[0][:, :3], b[1][:, :3], b[2][:, :3], b[3][:, :3]), ImdpError, r"shape \(n_actions, 32, 2\)"),
+        (lambda b: (b[0][0], b[1][0], b[2][0], b[3][0]), ImdpError, "shape"),  # no action axis
+        (lambda b: (b[0], b[0] - 1.0, b[2], b[3]), DataError, "mean_lo > mean_hi"),
+        (lambda b: (b[0] * np.nan, b[1], b[2], b[3]), DataError, "non-finite"),
+        (lambda b: (b[0], b[1], b[2] - 1.0, b[3]), DataError, "var_lo"),
+        (lambda b: (b[0], b[1], b[3] + 1.0, b[3]), DataError, "var_lo <= var_hi"),
     ],
 )
 def test_bad_boxes_are_clear_errors(
-    small_grid: Partition, change: Callable[[Boxes], Boxes], words: str
+    small_grid: Partition, change: Callable[[Arrays], Arrays], error: type[Exception], words: str
 ) -> None:
     rng = np.random.default_rng(18)
-    boxes: Boxes = change(made_up_boxes(small_grid, 2, rng))
-    with pytest.raises(ImdpError, match=words):
-        build_imdp(small_grid, *boxes, np.array([1e-3, 1e-3]), ["a", "b"])
+    b = made_up_boxes(small_grid, 2, rng)
+    arrays = change((b.mean_lo, b.mean_hi, b.var_lo, b.var_hi))
+    with pytest.raises(error, match=words):
+        imdp_of(small_grid, PosteriorBounds(*arrays), np.array([1e-3, 1e-3]), ["a", "b"])
+    with pytest.raises(ImdpError, match="PosteriorBounds"):
+        imdp_of(small_grid, b.to_arrays(), np.array([1e-3, 1e-3]), ["a", "b"])
 
 
 def test_bad_settings_are_clear_errors(small_grid: Partition) -> None:
     rng = np.random.default_rng(19)
     boxes = made_up_boxes(small_grid, 2, rng)
     with pytest.raises(ImdpError, match="noise_var"):
-        build_imdp(small_grid, *boxes, np.array([1e-3, 0.0]), ["a", "b"])
+        imdp_of(small_grid, boxes, np.array([1e-3, 0.0]), ["a", "b"])
     with pytest.raises(ImdpError, match="truncation"):
-        build_imdp(small_grid, *boxes, np.array([1e-3, 1e-3]), ["a", "b"], truncation=1.5)
+        imdp_of(small_grid, boxes, np.array([1e-3, 1e-3]), ["a", "b"], truncation=1.5)
     with pytest.raises(ImdpError, match="action names"):
-        build_imdp(small_grid, *boxes, np.array([1e-3, 1e-3]), ["a"])
+        imdp_of(small_grid, boxes, np.array([1e-3, 1e-3]), ["a"])
     with pytest.raises(ImdpError, match="ascending"):
-        build_rows(small_grid, np.array([3, 1]), *sub(boxes, slice(0, 2)), np.array([1e-3, 1e-3]))
+        build_rows(small_grid, np.array([3, 1]), boxes.take(slice(0, 2)), np.array([1e-3, 1e-3]))
 
 
 def test_cell_order_does_not_matter(small_grid: Partition) -> None:
@@ -392,8 +405,8 @@ def test_cell_order_does_not_matter(small_grid: Partition) -> None:
         label=small_grid.label[perm],
         propositions=small_grid.propositions,
     )
-    plain = build_rows(small_grid, None, *boxes, noise)
-    mixed = build_rows(shuffled, None, *sub(boxes, perm), noise)
+    plain = build_rows(small_grid, None, boxes, noise)
+    mixed = build_rows(shuffled, None, boxes.take(perm), noise)
     new_of_old = np.empty(N + 2, dtype=np.int64)
     new_of_old[perm] = np.arange(N)
     new_of_old[N:] = [N, N + 1]
@@ -419,7 +432,7 @@ def test_other_dimensions(n: int, cells_per_dim: int, K: int) -> None:
     rng = np.random.default_rng(21 + n)
     boxes = made_up_boxes(part, 2, rng, var_scale=3e-3)
     noise = np.full(n, 1e-3)
-    imdp = build_imdp(part, *boxes, noise, ["a", "b"])
+    imdp = imdp_of(part, boxes, noise, ["a", "b"])
     assert_structure(imdp, part, 2)
     st = assert_rows_sound(imdp, part, boxes, noise, K, rng)
     assert st["rows"] == 2 * part.n_cells
@@ -445,8 +458,8 @@ def test_dubins_like_grid_sampled_rows() -> None:
     var_lo = np.full_like(mean_lo, 1e-5)
     var_hi = np.full_like(mean_lo, 4e-4)
     noise = np.full(3, 1e-4)
-    boxes = (mean_lo, mean_hi, var_lo, var_hi)
-    imdp = build_imdp(part, *boxes, noise, [f"phi={p}" for p in phis])
+    boxes = PosteriorBounds(mean_lo, mean_hi, var_lo, var_hi)
+    imdp = imdp_of(part, boxes, noise, [f"phi={p}" for p in phis])
     assert_structure(imdp, part, 3)
     assert_rows_sound(imdp, part, boxes, noise, 6, np.random.default_rng(30))
 
@@ -461,7 +474,7 @@ def test_hand_checked_two_cell_row() -> None:
     part = grid_partition(Box(np.array([0.0]), np.array([2.0])), np.array([1.0]), {})
     one = np.ones((1, 2, 1))
     # cell 0: mean box [0.4, 0.6], posterior variance [0.01, 0.04], noise 0.01 → s ∈ [√0.02, √0.05]
-    imdp = build_imdp(part, 0.4 * one, 0.6 * one, 0.01 * one, 0.04 * one, np.array([0.01]), ["u"])
+    imdp = imdp_of(part, PosteriorBounds(0.4 * one, 0.6 * one, 0.01 * one, 0.04 * one), np.array([0.01]), ["u"])
     s_lo, s_hi = np.sqrt(0.02), np.sqrt(0.05)
     e0, e1 = imdp.row_ptr[0], imdp.row_ptr[1]
     np.testing.assert_array_equal(imdp.col[e0:e1], [0, 1, 2])  # both cells, outside; nothing dropped

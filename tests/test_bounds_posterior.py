@@ -9,13 +9,14 @@ import pytest
 import torch
 from torch import nn
 
-from dkl2prism.bounds.crown import relax_network
-from dkl2prism.bounds.kernel import (
+from dkl2prism.bounds import (
     NO_SPLITTING,
     BranchAndBound,
+    PosteriorBounds,
     action_posterior_bounds,
     posterior_bounds,
 )
+from dkl2prism.bounds.crown import relax_network
 from dkl2prism.errors import DataError
 from dkl2prism.learning.posterior import ActionPosterior, DimPosterior, network_forward
 
@@ -277,7 +278,7 @@ def test_one_dimensional_grid_path_is_sound_and_tight() -> None:
 
 
 def test_range_reduce_matches_brute_force() -> None:
-    from dkl2prism.bounds.kernel import _range_reduce
+    from dkl2prism.bounds.grid1d import _range_reduce
 
     rng = np.random.default_rng(19)
     values = rng.standard_normal(1000)
@@ -312,7 +313,8 @@ def test_fast_sub_box_bounds_match_dense_reference_and_are_sound(kind: str) -> N
     """The (S, m)-per-coordinate sub-box bounds (the default path) equal the (S, m, p) reference form up to
     rounding far inside the margins, and contain the standardised mean and variance at 1.2e5 sampled
     points of random sub-boxes (both with and without the attained-value evaluation)."""
-    from dkl2prism.bounds.kernel import _bound_subboxes, _bound_subboxes_dense, _mean_at, _prepare
+    from dkl2prism.bounds.enclosures import _bound_subboxes, _prepare
+    from dkl2prism.bounds.reference import _bound_subboxes_dense, _mean_at
 
     ap = make_action(kind, seed=21, m=200)
     rng = np.random.default_rng(22)
@@ -350,7 +352,8 @@ def test_reduced_enclosures_are_sound_and_contain_the_full_bounds(kind: str) -> 
     """Branch and bound leaves out the term-by-term mean enclosures and the variance on some halves. Each
     reduced form still contains the mean at 4e4 sampled points, is never tighter than the full form (it is
     an intersection of fewer enclosures), and the full form reports which enclosure won as the reference."""
-    from dkl2prism.bounds.kernel import _bound_subboxes, _bound_subboxes_dense, _mean_at, _prepare
+    from dkl2prism.bounds.enclosures import _bound_subboxes, _prepare
+    from dkl2prism.bounds.reference import _bound_subboxes_dense, _mean_at
 
     ap = make_action(kind, seed=31, m=150)
     rng = np.random.default_rng(32)
@@ -404,3 +407,98 @@ def test_allocator_tuning_is_idempotent_and_harmless() -> None:
     lo, hi = boxes(52, 40)
     pb = action_posterior_bounds(ap, lo, hi)
     assert count_outside(ap, lo, hi, pb, S=50, seed=53) == (0, 0, 0, 0)
+
+
+def valid_bounds(seed: int, shape: tuple[int, ...]) -> PosteriorBounds:
+    rng = np.random.default_rng(seed)
+    mean_lo = rng.standard_normal(shape)
+    var_lo = rng.uniform(0.0, 1e-2, shape)
+    mean_hi = mean_lo + rng.uniform(0.0, 0.1, shape)
+    return PosteriorBounds(mean_lo, mean_hi, var_lo, var_lo + rng.uniform(0, 1e-2, shape))
+
+
+def with_entry(b: PosteriorBounds, name: str, index: tuple[int, ...], value: float) -> dict[str, np.ndarray]:
+    arrays = {k: v.copy() for k, v in b.to_arrays().items()}
+    arrays[name][index] = value
+    return arrays
+
+
+@pytest.mark.parametrize(
+    "name, value, words",
+    [
+        ("mean_lo", np.nan, r"mean_lo has a non-finite entry \(nan\) at index \[1, 4, 2\]"),
+        ("var_hi", np.nan, r"var_hi has a non-finite entry \(nan\) at index \[1, 4, 2\]"),
+        ("var_lo", np.nan, r"var_lo has a non-finite entry"),
+        ("mean_hi", np.inf, r"mean_hi has a non-finite entry \(inf\)"),
+        ("mean_lo", 99.0, r"mean_lo > mean_hi at index \[1, 4, 2\]"),
+        ("var_lo", -1e-9, r"0 <= var_lo <= var_hi; violated at index \[1, 4, 2\]"),
+        ("var_lo", 1.0, r"0 <= var_lo <= var_hi; violated at index \[1, 4, 2\]"),
+    ],
+)
+def test_posterior_bounds_bad_values_are_clear_errors(name: str, value: float, words: str) -> None:
+    good = valid_bounds(1, (2, 6, 3))
+    with pytest.raises(DataError, match=words):
+        PosteriorBounds.from_arrays(with_entry(good, name, (1, 4, 2), value))
+
+
+def test_posterior_bounds_bad_shapes_and_types_are_clear_errors() -> None:
+    b = valid_bounds(2, (2, 6, 3))
+    with pytest.raises(DataError, match="one shape"):
+        PosteriorBounds(b.mean_lo, b.mean_hi[:, :5], b.var_lo, b.var_hi)
+    with pytest.raises(DataError, match=r"one shape \(\.\.\., n_cells, n\)"):
+        PosteriorBounds(*(a[0, 0] for a in b.to_arrays().values()))  # 1-D
+    with pytest.raises(DataError, match="float64 numpy array, got an array of dtype float32"):
+        PosteriorBounds(b.mean_lo.astype(np.float32), b.mean_hi, b.var_lo, b.var_hi)
+    with pytest.raises(DataError, match="var_hi must be a float64 numpy array, got list"):
+        PosteriorBounds(b.mean_lo, b.mean_hi, b.var_lo, b.var_hi.tolist())  # type: ignore[arg-type]
+    with pytest.raises(DataError, match="exactly the arrays mean_lo, mean_hi, var_lo, var_hi"):
+        PosteriorBounds.from_arrays({k: v for k, v in b.to_arrays().items() if k != "var_hi"})
+    with pytest.raises(DataError, match="at least one part"):
+        PosteriorBounds.concat([])
+    with pytest.raises(DataError, match="do not fit together"):
+        PosteriorBounds.concat([b, b.action(0)])
+    with pytest.raises(DataError, match="do not fit together"):
+        PosteriorBounds.stack([b.action(0), b.action(1).take(slice(0, 4))])
+    with pytest.raises(DataError, match="out of range"):
+        b.action(2)
+    with pytest.raises(DataError, match="leading action axis"):
+        b.action(0).action(0)
+    with pytest.raises(DataError, match="one-dimensional array of cell indices"):
+        b.take(np.array([[0, 1]]))
+    with pytest.raises(DataError, match=r"in 0\.\.5"):
+        b.take(np.array([0, 6]))
+    with pytest.raises(dataclasses.FrozenInstanceError):
+        b.mean_lo = b.mean_hi  # type: ignore[misc]
+
+
+def test_posterior_bounds_take_concat_stack_and_arrays_round_trip() -> None:
+    per_action = [valid_bounds(10 + a, (7, 3)) for a in range(3)]
+    b = PosteriorBounds.stack(per_action)
+    assert b.shape == (3, 7, 3) and b.n_cells == 7
+    for a, part in enumerate(per_action):
+        for name, arr in b.action(a).to_arrays().items():
+            np.testing.assert_array_equal(arr, part.to_arrays()[name])
+    cells = np.array([5, 0, 0, 3])
+    picked = b.take(cells)
+    assert picked.shape == (3, 4, 3)
+    for name, arr in picked.to_arrays().items():
+        np.testing.assert_array_equal(arr, b.to_arrays()[name][:, cells])
+    mask = np.arange(7) % 2 == 0
+    np.testing.assert_array_equal(b.take(mask).var_hi, b.var_hi[:, mask])
+    np.testing.assert_array_equal(per_action[0].take(cells).mean_lo, per_action[0].mean_lo[cells])  # no action axis
+    back = PosteriorBounds.concat([b.take(slice(0, 2)), b.take(np.arange(2, 5)), b.take(slice(5, None))])
+    again = PosteriorBounds.from_arrays(back.to_arrays())
+    assert list(again.to_arrays()) == ["mean_lo", "mean_hi", "var_lo", "var_hi"]  # the run directory's names
+    for name, arr in again.to_arrays().items():
+        np.testing.assert_array_equal(arr, b.to_arrays()[name])
+    empty = b.take(np.zeros(0, dtype=np.int64))  # e.g. a refinement round that adds no cell
+    assert empty.n_cells == 0 and PosteriorBounds.concat([empty, b]).n_cells == 7
+
+
+def test_action_posterior_bounds_are_a_posterior_bounds() -> None:
+    ap = make_action("gp", seed=61, m=40)
+    lo, hi = boxes(62, 10)
+    pb = action_posterior_bounds(ap, lo, hi)
+    assert isinstance(pb, PosteriorBounds) and pb.shape == (10, 3)
+    stacked = PosteriorBounds.stack([pb, pb])
+    assert stacked.shape == (2, 10, 3) and stacked.action(1).n_cells == 10

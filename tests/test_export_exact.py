@@ -17,7 +17,8 @@ from fractions import Fraction
 import numpy as np
 from test_synthesis_engine import exact_vertices
 
-from dkl2prism.abstraction import build_imdp
+from dkl2prism.abstraction import build_abstraction
+from dkl2prism.bounds import PosteriorBounds
 from dkl2prism.bounds.transitions import TINY
 from dkl2prism.imdp.drn import write_drn
 from dkl2prism.partition import grid_partition
@@ -63,7 +64,8 @@ def test_the_counterexample_of_the_issue_is_sound_in_exact_arithmetic(tmp_path):
     mean_lo = np.array([[[0.2], [0.7]]])
     mean_hi = np.array([[[0.471], [0.8]]])
     var = np.zeros((1, 2, 1))
-    imdp = build_imdp(part, mean_lo, mean_hi, var, var, np.array([2.5e-5]), ["u"], truncation=1e-9)
+    bounds = PosteriorBounds(mean_lo, mean_hi, var, var)
+    imdp = build_abstraction(part, bounds, np.array([2.5e-5]), ["u"], truncation=1e-9).imdp
     assert np.all(imdp.lo >= TINY)
     path = write_drn(imdp, tmp_path / "imdp.drn")
     rows = exact_rows(path)
@@ -94,9 +96,10 @@ def test_no_stored_lower_bound_exceeds_a_sampled_true_mass():
     var_lo = np.zeros((2, N, 2))
     var_hi = rng.uniform(0.0, 1e-5, size=(2, N, 2))
     noise = np.array([1e-5, 4e-5])
-    imdp = build_imdp(part, mean_lo, mean_hi, var_lo, var_hi, noise, ["a", "b"], truncation=1e-9)
+    bounds = PosteriorBounds(mean_lo, mean_hi, var_lo, var_hi)
+    imdp = build_abstraction(part, bounds, noise, ["a", "b"], truncation=1e-9).imdp
     assert np.all(imdp.lo >= TINY)
-    stats = assert_rows_sound(imdp, part, (mean_lo, mean_hi, var_lo, var_hi), noise, 64, rng)
+    stats = assert_rows_sound(imdp, part, bounds, noise, 64, rng)
     assert stats["rows"] == 2 * N and stats.get("moved_outside", 0) > 0
 
 
@@ -133,7 +136,8 @@ def test_the_product_merges_sink_entries_outward():
     c = rng.uniform(0.2, 0.8, size=(1, N, 2))
     mean_lo, mean_hi = c - 0.1, c + 0.1
     var = np.full((1, N, 2), 1e-3)
-    imdp = build_imdp(part, mean_lo, mean_hi, var, var, np.array([1e-2, 1e-2]), ["u"], truncation=1e-6)
+    bounds = PosteriorBounds(mean_lo, mean_hi, var, var)
+    imdp = build_abstraction(part, bounds, np.array([1e-2, 1e-2]), ["u"], truncation=1e-6).imdp
     dfa = ltlf_to_dfa("F(a)", imdp.propositions)
     product = build_product(imdp, dfa)
     accept = product.accept

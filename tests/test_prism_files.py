@@ -13,7 +13,8 @@ import pytest
 from prism_cli import read_vector, results, run_prism
 from test_imdp_io import assert_same_imdp, random_imdp
 
-from dkl2prism.abstraction import build_imdp
+from dkl2prism.abstraction import build_abstraction
+from dkl2prism.bounds import PosteriorBounds
 from dkl2prism.errors import ImdpError
 from dkl2prism.imdp import IMDP
 from dkl2prism.imdp.drn import write_drn
@@ -60,7 +61,8 @@ def made_up_imdp(part: Partition, seed: int = 0, noise: float = 1e-2) -> IMDP:
     mean_hi = mean_lo + rng.uniform(0, 0.05, mean_lo.shape)
     var_lo = noise * rng.uniform(0.0, 1.0, mean_lo.shape)
     var_hi = var_lo + noise * rng.uniform(0.0, 1.0, mean_lo.shape)
-    return build_imdp(part, mean_lo, mean_hi, var_lo, var_hi, np.full(part.dim, noise), ["a", "b"], truncation=1e-6)
+    bounds = PosteriorBounds(mean_lo, mean_hi, var_lo, var_hi)
+    return build_abstraction(part, bounds, np.full(part.dim, noise), ["a", "b"], truncation=1e-6).imdp
 
 
 def sta_table(path: Path) -> tuple[list[str], np.ndarray]:

@@ -501,14 +501,14 @@ def test_switching_back_to_earlier_model_settings_loads_the_right_model(
 
 def test_other_code_for_a_stage_recomputes_it(capsys: pytest.CaptureFixture[str], baseline: Path, tmp_path: Path,
                                               monkeypatch: pytest.MonkeyPatch) -> None:
-    """A run directory made by other code (here: another kernel-bound module) recomputes that stage instead of
+    """A run directory made by other code (here: another posterior-bounds package) recomputes that stage instead of
     reusing its old results; the stages before it stay cached, and so does the IMDP when the new bounds are
     the same numbers (its key hashes them)."""
     from dkl2prism import runner
 
     real = runner._code_digest
     monkeypatch.setattr(runner, "_code_digest",
-                        lambda *parts: real(*parts) + ("-other" if "bounds/kernel.py" in parts else ""))
+                        lambda *parts: real(*parts) + ("-other" if "bounds" in parts else ""))
     out, log = rerun(capsys, baseline, tmp_path, TINY)
     assert "[learn] learning: cached" in log
     assert "[posterior_bounds] posterior mean/variance bounds: cached" not in log
@@ -520,8 +520,8 @@ def test_other_code_for_a_stage_recomputes_it(capsys: pytest.CaptureFixture[str]
 def test_code_digest_follows_the_source() -> None:
     from dkl2prism import runner
 
-    a = runner._code_digest("bounds/kernel.py")
-    assert a == runner._code_digest("bounds/kernel.py") and len(a) == 16
+    a = runner._code_digest("bounds/enclosures.py")
+    assert a == runner._code_digest("bounds/enclosures.py") and len(a) == 16
     assert a != runner._code_digest("bounds/crown.py")
     assert runner._code_digest("synthesis") != runner._code_digest("spec")  # folders: every .py file in them
 
