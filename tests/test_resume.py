@@ -503,7 +503,7 @@ def test_switching_back_to_earlier_model_settings_loads_the_right_model(
 
 def test_other_code_for_a_stage_recomputes_it(capsys: pytest.CaptureFixture[str], baseline: Path, tmp_path: Path,
                                               monkeypatch: pytest.MonkeyPatch) -> None:
-    """A run directory made by other code (here: another kernel-bound module) recomputes that stage instead of
+    """A run directory made by other code (here: another posterior-bounds package) recomputes that stage instead of
     reusing its old results; the stages before it stay cached, and so does the IMDP when the new bounds are
     the same numbers (its key hashes them)."""
     from dkl2prism.bounds import stage as bounds_stage

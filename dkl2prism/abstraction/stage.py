@@ -19,32 +19,32 @@ from dkl2prism.imdp import IMDP
 from dkl2prism.stage import ArrayStage, code_digest, stage_key
 
 if TYPE_CHECKING:
-    from dkl2prism.bounds.stage import CellBounds
+    from dkl2prism.bounds.artifact import PosteriorBounds
     from dkl2prism.partition import Partition
     from dkl2prism.rounds import Round, RoundPlan
 
 REUSE_MIN_SHARE = 0.5  # reuse a refined round's rows only when they hold half the old transitions or more
 
 
-def abstract(task: Task, partition: Partition, cb: CellBounds, progress: Callable[..., None] | None = None) -> IMDP:
+def abstract(task: Task, partition: Partition, cb: PosteriorBounds,
+             progress: Callable[..., None] | None = None) -> IMDP:
     """The IMDP of the partition from its cells' posterior bounds, every row computed."""
-    from dkl2prism.abstraction import build_imdp
+    from dkl2prism.abstraction import build_abstraction
 
-    return build_imdp(partition, cb.mean_lo, cb.mean_hi, cb.var_lo, cb.var_hi, task.system.noise_var,
-                      task.system.action_names, truncation=task.abstraction.truncation, progress=progress)
+    return build_abstraction(partition, cb, task.system.noise_var, task.system.action_names,
+                             truncation=task.abstraction.truncation, progress=progress).imdp
 
 
-def abstract_refined(task: Task, plan: RoundPlan, cb: CellBounds, previous: Round,
+def abstract_refined(task: Task, plan: RoundPlan, cb: PosteriorBounds, previous: Round,
                      progress: Callable[..., None] | None = None) -> IMDP:
     """The IMDP of a refined partition, reusing the previous round's rows where valid (module docstring)."""
     from dkl2prism.abstraction import assemble_imdp, rebuild_after_split, rows_of_imdp
     from dkl2prism.abstraction.builder import MAX_TRANSITIONS
 
     noise, truncation = task.system.noise_var, task.abstraction.truncation
-    pb = previous.cell_bounds
-    old = rows_of_imdp(previous.imdp, pb.mean_lo, pb.mean_hi, pb.var_lo, pb.var_hi, noise, truncation)
-    block = rebuild_after_split(old, plan.partition, plan.parent, cb.mean_lo, cb.mean_hi, cb.var_lo, cb.var_hi,
-                                noise, truncation, progress, min_reuse_share=REUSE_MIN_SHARE)
+    old = rows_of_imdp(previous.imdp, previous.cell_bounds, noise, truncation)
+    block = rebuild_after_split(old, plan.partition, plan.parent, cb, noise, truncation, progress,
+                                min_reuse_share=REUSE_MIN_SHARE)
     del old
     if block.n_transitions > MAX_TRANSITIONS:
         raise ImdpError(
@@ -58,7 +58,7 @@ def abstract_refined(task: Task, plan: RoundPlan, cb: CellBounds, previous: Roun
 class TransitionsInputs:
     task: Task
     plan: RoundPlan
-    bounds: CellBounds
+    bounds: PosteriorBounds
     previous: Round | None
 
 

@@ -14,51 +14,21 @@ S-DKL, x1 output on an eighth of a cell: 0.055 wide from the parent's lines, 0.0
 
 from __future__ import annotations
 
-import dataclasses
 from collections.abc import Callable
 from dataclasses import dataclass
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
+from dkl2prism.bounds.artifact import PosteriorBounds
 from dkl2prism.bounds.crown import LinearRelaxation
 from dkl2prism.stage import ArrayStage, code_digest, stage_key
 
 if TYPE_CHECKING:
+    from dkl2prism.io.rundir import RunDir
     from dkl2prism.rounds import Round, RoundPlan
 
 RELAXATION_FIELDS = ("lower", "upper", "A_lo", "b_lo", "A_hi", "b_hi", "out_lo", "out_hi")
-
-
-@dataclass(frozen=True)
-class CellBounds:
-    """Posterior mean/variance bounds of f(x, a) over every cell: arrays (n_actions, n_cells, n)."""
-
-    mean_lo: np.ndarray
-    mean_hi: np.ndarray
-    var_lo: np.ndarray
-    var_hi: np.ndarray
-
-    def take(self, cells: np.ndarray) -> CellBounds:
-        return CellBounds(*(getattr(self, f.name)[:, cells] for f in dataclasses.fields(self)))
-
-    @staticmethod
-    def concat(parts: list[CellBounds]) -> CellBounds:
-        return CellBounds(
-            *(np.concatenate([getattr(p, f.name) for p in parts], axis=1) for f in dataclasses.fields(CellBounds))
-        )
-
-    @staticmethod
-    def of_actions(parts: list[Any]) -> CellBounds:
-        """From one PosteriorBoxBounds (arrays (n_cells, n)) per action, in action order."""
-        return CellBounds(*(np.stack([getattr(p, f.name) for p in parts]) for f in dataclasses.fields(CellBounds)))
-
-    def to_arrays(self) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
-        return dataclasses.asdict(self), {}
-
-    @classmethod
-    def from_arrays(cls, arrays: dict[str, np.ndarray], meta: dict[str, Any]) -> CellBounds:
-        return cls(**{f.name: arrays[f.name] for f in dataclasses.fields(cls)})
 
 
 @dataclass(frozen=True)
@@ -131,10 +101,10 @@ def child_relaxation(parent_relax: LinearRelaxation, network: Any, parent: np.nd
 
 def posterior_on_boxes(model: Any, lo: np.ndarray, hi: np.ndarray,
                        relaxations: tuple[LinearRelaxation, ...] | None,
-                       progress: Callable[..., None] | None = None) -> CellBounds:
+                       progress: Callable[..., None] | None = None) -> PosteriorBounds:
     """Posterior mean and variance bounds of every action over the boxes [lo, hi], using each action's
     relaxation of these boxes (or relaxing the network once itself where none is given)."""
-    from dkl2prism.bounds.kernel import action_posterior_bounds
+    from dkl2prism.bounds.posterior import action_posterior_bounds
 
     parts = []
     for a, ap in enumerate(model.actions):
@@ -142,7 +112,7 @@ def posterior_on_boxes(model: Any, lo: np.ndarray, hi: np.ndarray,
         parts.append(action_posterior_bounds(ap, lo, hi, relaxation=r))
         if progress is not None:
             progress(f"{a + 1}/{len(model.actions)} actions")
-    return CellBounds.of_actions(parts)
+    return PosteriorBounds.stack(parts)
 
 
 def _new_cells(plan: RoundPlan) -> np.ndarray:
@@ -202,7 +172,7 @@ class PosteriorStage(ArrayStage):
 
     name = "posterior_bounds"
     title = "posterior mean/variance bounds"
-    artifact_type = CellBounds
+    artifact_type = PosteriorBounds
 
     def key(self, i: PosteriorInputs) -> str:
         return stage_key(self.name, i.relaxation_key, None if i.previous is None else i.previous.keys[self.name],
@@ -213,7 +183,16 @@ class PosteriorStage(ArrayStage):
             return self.title
         return f"{self.title} of {i.plan.n_new} new cells"
 
-    def run(self, i: PosteriorInputs, progress: Callable[..., None]) -> CellBounds:
+    def store(self, run_dir: RunDir, key: str, artifact: PosteriorBounds) -> None:
+        run_dir.save_stage(self.name, key, artifact.to_arrays(), {})
+
+    def restore(self, run_dir: RunDir, key: str, inputs: PosteriorInputs) -> PosteriorBounds | None:
+        if not run_dir.has_stage(self.name, key):
+            return None
+        arrays, _ = run_dir.load_stage(self.name, key)
+        return PosteriorBounds.from_arrays(arrays)
+
+    def run(self, i: PosteriorInputs, progress: Callable[..., None]) -> PosteriorBounds:
         P, new = i.plan.partition, _new_cells(i.plan)
         rel = i.relaxations.per_action
         new_rel = None if rel is None else tuple(take_relaxation(r, new) for r in rel)
@@ -223,4 +202,4 @@ class PosteriorStage(ArrayStage):
         if i.plan.n_kept == 0:
             return fresh
         assert i.previous is not None
-        return CellBounds.concat([i.previous.cell_bounds.take(i.plan.parent[:i.plan.n_kept]), fresh])
+        return PosteriorBounds.concat([i.previous.cell_bounds.take(i.plan.parent[:i.plan.n_kept]), fresh])

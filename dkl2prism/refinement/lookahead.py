@@ -11,7 +11,7 @@ import numpy as np
 from dkl2prism.partition import Partition
 
 if TYPE_CHECKING:
-    from dkl2prism.bounds.stage import CellBounds
+    from dkl2prism.bounds.artifact import PosteriorBounds
 
 
 @dataclass(frozen=True)
@@ -34,7 +34,7 @@ def halves(P: Partition, cells: np.ndarray, dims: np.ndarray) -> tuple[np.ndarra
     return np.concatenate([cells, cells]), np.concatenate([lo, lo2]), np.concatenate([hi1, hi])
 
 
-def box_bounds(model: Any, prev: Any, parent: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> CellBounds:
+def box_bounds(model: Any, prev: Any, parent: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> PosteriorBounds:
     """Posterior bounds over boxes inside cells ``parent`` of prev's partition, bounded as a refined cell's
     would be (bounds/stage.py: relax_boxes with the parent's relaxation, one box each)."""
     from dkl2prism.bounds.stage import posterior_on_boxes, relax_boxes
@@ -103,8 +103,7 @@ def one_step_values(round_: Any, child_model: ChildModel, parent: np.ndarray, lo
     for c0 in range(0, len(parent), N):  # build_rows takes at most N boxes at once
         sl = slice(c0, min(c0 + N, len(parent)))
         C = sl.stop - sl.start
-        block = build_rows(P, np.arange(C), cb.mean_lo[:, sl], cb.mean_hi[:, sl], cb.var_lo[:, sl],
-                           cb.var_hi[:, sl], child_model.noise_var, child_model.truncation)
+        block = build_rows(P, np.arange(C), cb.take(sl), child_model.noise_var, child_model.truncation)
         entry_row = np.repeat(np.arange(block.n_rows), np.diff(block.row_ptr))
         src_state = s0[sl][entry_row // A]
         col = block.col
