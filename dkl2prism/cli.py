@@ -13,18 +13,16 @@ import os
 import signal
 import sys
 import threading
-import time
 import traceback
 import warnings
 from collections.abc import Iterator
 from contextlib import contextmanager
-from dataclasses import dataclass
 from pathlib import Path
 from typing import TextIO
 
 from dkl2prism.errors import Dkl2PrismError
 from dkl2prism.io.atomic import atomic_write_text
-from dkl2prism.report import Reporter
+from dkl2prism.report import Reporter, attach_handler, detach_handler
 
 EXIT_BAD_INPUT = 2
 EXIT_INTERNAL = 1
@@ -163,7 +161,7 @@ def main(argv: list[str] | None = None) -> int:
               file=sys.stderr)
         return EXIT_BAD_INPUT
     log = _setup_log(log_stream)
-    rep = CliReporter(quiet=args.quiet, verbose=args.verbose, log_stream=log_stream)
+    rep = Reporter(quiet=args.quiet, verbose=args.verbose, stream=sys.stderr)  # the one handler on stderr
     log.info("dkl2prism %s", " ".join(sys.argv[1:] if argv is None else argv))
     old_showwarning = warnings.showwarning
     try:
@@ -177,6 +175,7 @@ def main(argv: list[str] | None = None) -> int:
                 rc = _main_guarded(args, rep, log)
     finally:
         warnings.showwarning = old_showwarning
+        rep.close()
         _close_log(log)
         if log_stream is not None:
             log_stream.close()
@@ -190,7 +189,7 @@ def main(argv: list[str] | None = None) -> int:
     return rc
 
 
-def _main_guarded(args: argparse.Namespace, rep: CliReporter, log: logging.Logger) -> int:
+def _main_guarded(args: argparse.Namespace, rep: Reporter, log: logging.Logger) -> int:
     try:
         return _dispatch(args, rep)
     except Dkl2PrismError as e:
@@ -212,7 +211,7 @@ def _main_guarded(args: argparse.Namespace, rep: CliReporter, log: logging.Logge
         return EXIT_INTERNAL
 
 
-def _dispatch(args: argparse.Namespace, rep: CliReporter) -> int:
+def _dispatch(args: argparse.Namespace, rep: Reporter) -> int:
     if args.command == "run":
         from dkl2prism.config import load_task
         from dkl2prism.runner import print_summary_table, run_task
@@ -281,10 +280,10 @@ def _dispatch(args: argparse.Namespace, rep: CliReporter) -> int:
     raise Dkl2PrismError(f"unknown command {args.command}")
 
 
-def _emit(rep: CliReporter, text: str) -> None:
+def _emit(rep: Reporter, text: str) -> None:
     """A command's result: on stdout (even with --quiet) and in the log."""
     print(text)
-    rep._log(text)
+    logging.getLogger(SESSION_LOG).info(text)
 
 
 def _preflight(task) -> None:  # noqa: ANN001
@@ -298,67 +297,31 @@ def _preflight(task) -> None:  # noqa: ANN001
         pl.load_data(task)
 
 
-@dataclass
-class CliReporter(Reporter):
-    """The Reporter of the command line: everything it prints also goes to the --log file (debug lines
-    included, whatever --quiet says), and it carries the test hook that stops a run inside a stage.
-
-    Test hook: with ``DKL2PRISM_TEST_STOP_AT=<stage>`` in the environment, the run writes the file named by
-    ``DKL2PRISM_TEST_STOP_FILE`` (if set) when that stage starts (not when it is read from the cache) and
-    then waits there for up to ``DKL2PRISM_TEST_STOP_S`` seconds (default 120), so that a test can send
-    SIGINT or SIGKILL at a known point. Without the variable nothing changes.
-    """
-
-    log_stream: TextIO | None = None
-
-    def _log(self, msg: str) -> None:
-        if self.log_stream is not None:
-            self.log_stream.write(msg + "\n")
-            self.log_stream.flush()
-
-    def info(self, msg: str) -> None:
-        self._log(msg)
-        super().info(msg)
-
-    def debug(self, msg: str) -> None:
-        self._log(f"  {msg}")
-        super().debug(msg)
-
-    def warn(self, msg: str) -> None:
-        self._log(f"WARNING: {msg}")
-        super().warn(msg)
-
-    @contextmanager
-    def stage(self, name: str, what: str, *, cached: bool = False) -> Iterator[None]:
-        with super().stage(name, what, cached=cached):
-            if not cached and os.environ.get("DKL2PRISM_TEST_STOP_AT") == name:
-                _stop_here()
-            yield
-
-
-def _stop_here() -> None:
-    marker = os.environ.get("DKL2PRISM_TEST_STOP_FILE")
-    if marker:
-        Path(marker).write_text(str(os.getpid()))
-    time.sleep(float(os.environ.get("DKL2PRISM_TEST_STOP_S", "120")))
+SESSION_LOG = "dkl2prism.cli"  # the command line, and the errors and results the CLI prints itself
 
 
 def _setup_log(stream: TextIO | None) -> logging.Logger:
-    log = logging.getLogger("dkl2prism")
+    """The --log file gets every record of the package at debug level (whatever --quiet says) and the CLI's
+    session lines, which go nowhere else: the CLI prints those itself (results on stdout, errors with their
+    own wording), so they must not reach the terminal handler too (propagate off)."""
+    log = logging.getLogger(SESSION_LOG)
     log.setLevel(logging.INFO)
     log.propagate = False
     _close_log(log)
     if stream is not None:
         h: logging.Handler = logging.StreamHandler(stream)
         h.setFormatter(logging.Formatter("%(asctime)s %(levelname)s %(message)s"))
+        h.setLevel(logging.DEBUG)
+        attach_handler(h)
     else:
-        h = logging.NullHandler()
+        h = logging.NullHandler()  # else Python's last-resort handler would print the error records again
     log.addHandler(h)
     return log
 
 
 def _close_log(log: logging.Logger) -> None:
     for h in list(log.handlers):
+        detach_handler(h)
         log.removeHandler(h)
         h.close()
 
