@@ -57,7 +57,7 @@ def main() -> None:
         run_dir = ROOT / "runs" / "bench" / name
         t0 = time.perf_counter()
         try:
-            run = run_task(task, run_dir, Reporter(verbose=True))
+            run = run_task(task, run_dir, Reporter(verbose=True, stream=sys.stderr))
         except Dkl2PrismError as exc:
             # record why the experiment could not finish (and keep going with the others)
             print(f"{name}: failed: {exc}", file=sys.stderr)
@@ -80,7 +80,7 @@ def main() -> None:
         if args.validate:
             from dkl2prism.validate import validate_run
 
-            rep = validate_run(run_dir, cells=60, runs=200, horizon=200, seed=0, rep=Reporter())
+            rep = validate_run(run_dir, cells=60, runs=200, horizon=200, seed=0, rep=Reporter(stream=sys.stderr))
             result["validation"] = {k: v for k, v in rep.items() if k != "rows"}
         (out_dir / f"{name}.json").write_text(json.dumps(result, indent=2, default=float) + "\n")
     if failed:

@@ -64,7 +64,7 @@ def main() -> None:
         rels.append(LinearRelaxation(P.lower, P.upper, zeros, olo, zeros, ohi, olo, ohi))
     print(f"sampled boxes in {time.perf_counter() - t0:.1f} s; median width (action 0) "
           f"{np.array2string(np.median(rels[0].out_hi - rels[0].out_lo, 0), precision=3)}")
-    rep = Reporter()
+    rep = Reporter(stream=sys.stderr)
     cb = pl.bound_posteriors(model, P, tuple(rels))
     imdp = pl.abstract(task, P, cb, rep)
     tables, _, _ = pl.synthesize_round(task, P, imdp, pl.make_dfa(task), rep)

@@ -112,7 +112,7 @@ def relax(model: Any, partition: Partition, progress: Any = None,
     for a, ap in enumerate(model.actions):
         out.append(relax_network_split(ap.network, partition.lower, partition.upper, split))
         if progress is not None:
-            progress(f"{a + 1}/{len(model.actions)} actions")
+            progress(f"{a + 1}/{len(model.actions)} actions", a + 1, len(model.actions))
     return tuple(out)
 
 
@@ -125,7 +125,7 @@ def bound_posteriors(model: Any, partition: Partition, relaxations: tuple[Any, .
         r = None if relaxations is None else relaxations[a]
         parts.append(action_posterior_bounds(ap, partition.lower, partition.upper, relaxation=r))
         if progress is not None:
-            progress(f"{a + 1}/{len(model.actions)} actions")
+            progress(f"{a + 1}/{len(model.actions)} actions", a + 1, len(model.actions))
     return CellBounds.of_actions(parts)
 
 

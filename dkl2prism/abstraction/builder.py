@@ -54,7 +54,7 @@ from __future__ import annotations
 
 import dataclasses
 import time
-from collections.abc import Callable, Sequence
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -72,6 +72,7 @@ from dkl2prism.errors import ImdpError
 from dkl2prism.imdp import IMDP, SINK_ACTION
 from dkl2prism.imdp.rounding import room_below_one
 from dkl2prism.partition import Partition
+from dkl2prism.report import ProgressCallback
 
 OUTSIDE = "outside"
 TRUNCATED = "truncated"
@@ -84,7 +85,7 @@ REACH_TAIL_SHARE = 1e-2  # the per-side tail beyond the reach box is below trunc
 # names the cause (usually wide mean boxes) instead of exhausting memory later.
 MAX_TRANSITIONS = 100_000_000
 
-Progress = Callable[[str], None]  # receives one line of text per chunk (the project's convention)
+Progress = ProgressCallback  # a line of text per chunk, with the rows done of all (report.py)
 
 
 @dataclass(frozen=True)
@@ -355,7 +356,7 @@ def build_rows(
         if n_kept > MAX_TRANSITIONS:
             _too_many_transitions(n_kept, int(r1), R, m_hi - m_lo, index.step)
         if progress is not None:
-            progress(f"transition rows {int(r1)}/{R} ({100.0 * int(r1) / max(R, 1):.0f} %)")
+            progress(f"transition rows {int(r1)}/{R} ({100.0 * int(r1) / max(R, 1):.0f} %)", int(r1), R)
     if parts[0]:
         counts, col, lo, hi, lump_hi = (_join_and_clear(part) for part in parts)
     else:

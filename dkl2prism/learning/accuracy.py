@@ -14,7 +14,6 @@ and the z quantiles z50, z95, z99 and z_max.
 from __future__ import annotations
 
 import dataclasses
-from collections.abc import Callable
 from typing import Any
 
 import numpy as np
@@ -24,6 +23,7 @@ from dkl2prism.data import simulate, split_for_task
 from dkl2prism.errors import ConfigError
 from dkl2prism.learning.calibration import calibrate_action
 from dkl2prism.learning.model import LearnedModel, train_model
+from dkl2prism.report import ProgressCallback
 from dkl2prism.systems import System
 
 
@@ -76,7 +76,7 @@ def _figures(model: LearnedModel, action: int, mu: np.ndarray, var: np.ndarray, 
 
 
 def run_accuracy(task: Task, kinds: list[str], n_test: int = 100_000, seed: int = 1, action: int = 0,
-                 progress: Callable[[str], None] | None = None) -> dict[str, dict[str, Any]]:
+                 progress: ProgressCallback | None = None) -> dict[str, dict[str, Any]]:
     """Simulate the task's data, train each kind and report calibrated and raw accuracy for ``action``.
 
     Returns {kind: {"err_mu", "err_sigma", "coverage_2sigma", "z_max", ..., "train_s", "inflation",

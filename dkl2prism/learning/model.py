@@ -27,7 +27,6 @@ import shutil
 import tempfile
 import time
 import warnings
-from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -42,6 +41,7 @@ from dkl2prism.learning.calibration import CalibrationRecord, calibrate_action, 
 from dkl2prism.learning.gp import GPHyper, group_by_size, posterior_arrays, stable_hyper, train_batch_gp
 from dkl2prism.learning.networks import build_sequential, layer_sizes, train_networks, train_networks_per_output
 from dkl2prism.learning.posterior import ActionPosterior, DimPosterior, network_forward
+from dkl2prism.report import ProgressCallback
 from dkl2prism.systems import System
 
 FORMAT_VERSION = 1
@@ -189,7 +189,7 @@ def _check_inputs(model_cfg: ModelConfig, system: System, d_a: Dataset, d_pred: 
 
 
 def train_model(model_cfg: ModelConfig, system: System, d_a: Dataset, d_pred: Dataset, d_hold: Dataset,
-                seed: int, progress: Callable[[str], None] | None = None) -> LearnedModel:
+                seed: int, progress: ProgressCallback | None = None) -> LearnedModel:
     """Train the model of kind ``model_cfg.kind`` for every action of ``system`` (module docstring)."""
     _check_inputs(model_cfg, system, d_a, d_pred, d_hold)
     say = progress or (lambda _msg: None)
@@ -221,7 +221,7 @@ def train_model(model_cfg: ModelConfig, system: System, d_a: Dataset, d_pred: Da
             epochs = max(1, epochs * steps_full // max(1, steps_l))
         trainer = train_networks_per_output if per_output else train_networks
         trained, mse = trainer([d[0] for d in data], [d[1] for d in data], model_cfg.hidden,
-                               epochs, model_cfg.batch_size, model_cfg.lr, seed, say, model_cfg.linear_part)
+                               epochs, model_cfg.batch_size, model_cfg.lr, seed, progress, model_cfg.linear_part)
         nets = list(trained)
 
     # GP inputs and standardised targets for every (action, dim) pair, flattened as index a * n + j.

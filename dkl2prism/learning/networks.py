@@ -26,13 +26,14 @@ grows with the ReLUs that are unstable over a cell, and both cut that number (BE
 
 from __future__ import annotations
 
-from collections.abc import Callable, Sequence
+from collections.abc import Sequence
 
 import numpy as np
 import torch
 from torch import nn
 
 from dkl2prism.learning.threads import single_threaded
+from dkl2prism.report import ProgressCallback
 
 
 def _init_batched_layers(sizes: Sequence[int], n_nets: int, gen: torch.Generator
@@ -79,7 +80,7 @@ def _epoch_batches(n_points: np.ndarray, batch_size: int, epochs: int, rng: np.r
 
 def train_networks(xs: Sequence[np.ndarray], ys: Sequence[np.ndarray], hidden: Sequence[int], epochs: int,
                    batch_size: int, lr: float, seed: int,
-                   progress: Callable[[str], None] | None = None,
+                   progress: ProgressCallback | None = None,
                    linear_part: bool = False) -> tuple[list[nn.Sequential], np.ndarray]:
     """Train one MLP n -> hidden -> n_y per action on (xs[a], ys[a]) (n_y = ys[a].shape[1]); return frozen
     float64 networks mapping raw x to raw predicted targets, and each final training MSE per target (A, n_y).
@@ -133,7 +134,7 @@ def train_networks(xs: Sequence[np.ndarray], ys: Sequence[np.ndarray], hidden: S
 
 def _run_steps(layers: list[tuple[torch.Tensor, torch.Tensor]], opt: torch.optim.Optimizer,
                xs_t: torch.Tensor, ys_t: torch.Tensor, batches_t: torch.Tensor, lr: float, n_nets: int,
-               report_every: int, progress: Callable[[str], None] | None) -> None:
+               report_every: int, progress: ProgressCallback | None) -> None:
     arange_a = torch.arange(n_nets)[:, None]
     steps = batches_t.shape[0]
     for step in range(steps):
@@ -151,7 +152,8 @@ def _run_steps(layers: list[tuple[torch.Tensor, torch.Tensor]], opt: torch.optim
             group["lr"] = lr * (0.01 + 0.99 * 0.5 * (1.0 + np.cos(np.pi * step / steps)))
         opt.step()
         if progress is not None and (step + 1) % report_every == 0:
-            progress(f"network pretraining: step {step + 1}/{steps}, mean loss {loss.item() / n_nets:.3g}")
+            progress(f"network pretraining: step {step + 1}/{steps}, mean loss {loss.item() / n_nets:.3g}",
+                     step + 1, steps)
 
 
 def _frozen_sequential(affine: Sequence[tuple[torch.Tensor, torch.Tensor]]) -> nn.Sequential:
@@ -252,7 +254,7 @@ def with_linear_part(mlp: nn.Sequential, C: np.ndarray, d: np.ndarray, lo: np.nd
 
 def train_networks_per_output(xs: Sequence[np.ndarray], ys: Sequence[np.ndarray], hidden: Sequence[int],
                               epochs: int, batch_size: int, lr: float, seed: int,
-                              progress: Callable[[str], None] | None = None,
+                              progress: ProgressCallback | None = None,
                               linear_part: bool = False) -> tuple[list[nn.Sequential], np.ndarray]:
     """One MLP n -> hidden -> 1 per action *and output* j (all A·n trained at once, as in train_networks),
     each action's n networks then joined into one block-diagonal network n -> n·hidden -> n.
