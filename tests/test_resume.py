@@ -2,9 +2,10 @@
 same seed give bit-identical files; changing one setting recomputes only the stages that depend on it.
 
 The runs are real ``python -m dkl2prism run`` processes on the tiny fixture task (sys2d, plain GP, 64 cells,
-a few seconds each). To interrupt a run inside a given stage deterministically, the CLI's test hook is used:
-with ``DKL2PRISM_TEST_STOP_AT=<stage>`` the process writes ``DKL2PRISM_TEST_STOP_FILE`` when the stage starts
-and waits there, and the test then sends the signal. One case interrupts real work (the GP training) instead.
+a few seconds each). To interrupt a run inside a given stage deterministically, the run is started through
+tests/stop_at_stage.py instead: the same command line, but the process writes a marker file when the stage
+starts and waits there, and the test then sends the signal. One case interrupts real work (the GP training)
+instead.
 """
 
 from __future__ import annotations
@@ -31,14 +32,22 @@ FIXTURES = Path(__file__).resolve().parent / "fixtures"
 TINY = FIXTURES / "tiny.toml"
 OUTPUTS = ("imdp.drn", "imdp.tra", "imdp.lab", "imdp.sta")
 EXIT_WITHIN_S = 2.0  # issue 17: a signal ends the run within this, at any stage
+HOLD_S = 120  # how long a run held at a stage waits there for the test's signal
 
 
 def command(out: Path, task: Path = TINY) -> list[str]:
     return [sys.executable, "-m", "dkl2prism", "run", str(task), "--out", str(out), "--no-plots"]
 
 
+def command_held_at(stage: str, marker: Path, out: Path, task: Path = TINY) -> list[str]:
+    """:func:`command`, but the process writes ``marker`` when ``stage`` starts and waits there
+    (tests/stop_at_stage.py)."""
+    return [sys.executable, str(Path(__file__).resolve().parent / "stop_at_stage.py"), stage, str(marker),
+            str(HOLD_S), "--", *command(out, task)[3:]]
+
+
 def env(**extra: str) -> dict[str, str]:
-    e = {k: v for k, v in os.environ.items() if not k.startswith("DKL2PRISM_TEST_")}
+    e = dict(os.environ)
     e.update(MPLBACKEND="Agg", **extra)
     return e
 
@@ -76,15 +85,13 @@ def survivors(pgid: int) -> list[str]:
 
 def interrupted_at(out: Path, tmp_path: Path, stage: str, sig: signal.Signals,
                    task: Path = TINY) -> tuple[int, str]:
-    """Start a run, wait until ``stage`` has started (the hook's marker file), send ``sig``; (returncode, stderr).
+    """Start a run, wait until ``stage`` has started (the marker file), send ``sig``; (returncode, stderr).
     The run must end within EXIT_WITHIN_S of the signal and leave no process of its group behind."""
     marker = tmp_path / f"stopped-at-{stage}"
     errfile = tmp_path / f"stderr-{stage}.txt"
     with open(errfile, "w") as err:
-        proc = subprocess.Popen(command(out, task), cwd=ROOT, stderr=err, stdout=subprocess.DEVNULL,
-                                start_new_session=True,
-                                env=env(DKL2PRISM_TEST_STOP_AT=stage, DKL2PRISM_TEST_STOP_FILE=str(marker),
-                                        PYTHONFAULTHANDLER="1"),
+        proc = subprocess.Popen(command_held_at(stage, marker, out, task), cwd=ROOT, stderr=err,
+                                stdout=subprocess.DEVNULL, start_new_session=True, env=env(PYTHONFAULTHANDLER="1"),
                                 preexec_fn=_default_signals)
         try:
             deadline = time.monotonic() + 240
@@ -240,7 +247,7 @@ def test_sigkill_mid_stage_resumes_to_the_same_result(baseline: Path, tmp_path: 
 
 @pytest.mark.slow
 def test_sigint_during_training_resumes_to_the_same_result(baseline: Path, tmp_path: Path) -> None:
-    """No hook: the signal lands inside the GP's Adam loop (torch), which must stop cleanly as well."""
+    """Not held at a stage: the signal lands inside the GP's Adam loop (torch), which must stop cleanly as well."""
     out = tmp_path / "run"
     errfile = tmp_path / "stderr.txt"
     with open(errfile, "w") as err:
@@ -571,14 +578,14 @@ def test_a_damaged_stage_file_is_recomputed_to_the_same_result(baseline: Path, t
 
 
 def test_a_second_run_into_a_busy_directory_exits_2_at_once(tmp_path: Path) -> None:
-    """Issue 17: while one `dkl2prism run` writes runs/x (held inside a stage by the test hook), a second one
+    """Issue 17: while one `dkl2prism run` writes runs/x (held inside a stage by tests/stop_at_stage.py), a second one
     into the same directory exits 2 at once naming the first's PID, and changes nothing; so does an export
     into it. The first then ends normally on SIGINT."""
     out = tmp_path / "run"
     marker = tmp_path / "stopped"
-    first = subprocess.Popen(command(out), cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
-                             start_new_session=True, preexec_fn=_default_signals,
-                             env=env(DKL2PRISM_TEST_STOP_AT="transitions", DKL2PRISM_TEST_STOP_FILE=str(marker)))
+    first = subprocess.Popen(command_held_at("transitions", marker, out), cwd=ROOT, stdout=subprocess.DEVNULL,
+                             stderr=subprocess.DEVNULL, start_new_session=True, preexec_fn=_default_signals,
+                             env=env())
     try:
         deadline = time.monotonic() + 240
         while not marker.exists():
