@@ -293,7 +293,7 @@ def build_rows(
 
     mean_lo … var_hi: (n_actions, len(cells), n) bounds of the posterior mean and posterior variance
     of f(x, a) over each of those cells; noise_var (n,) the system noise (total variance = posterior
-    + noise). ``progress`` receives a line "transition rows done/total (p %)" after each chunk.
+    + noise). ``progress`` receives a line "transition rows done/total (p %)" and done, total after each chunk.
     """
     t0 = time.perf_counter()
     N, n = partition.n_cells, partition.dim
