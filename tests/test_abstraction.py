@@ -337,10 +337,11 @@ def test_build_rows_on_a_subset_matches_the_full_build(small_grid: Partition) ->
 def test_progress_is_reported(small_grid: Partition) -> None:
     rng = np.random.default_rng(17)
     boxes = made_up_boxes(small_grid, 2, rng)
-    calls: list[str] = []
-    build_imdp(small_grid, *boxes, np.array([1e-3, 1e-3]), ["a", "b"], progress=calls.append)
+    calls: list[tuple[str, int | None, int | None]] = []
+    build_imdp(small_grid, *boxes, np.array([1e-3, 1e-3]), ["a", "b"],
+               progress=lambda message, done=None, total=None: calls.append((message, done, total)))
     R = 2 * small_grid.n_cells
-    assert calls and calls[-1] == f"transition rows {R}/{R} (100 %)"
+    assert calls and calls[-1] == (f"transition rows {R}/{R} (100 %)", R, R)
 
 
 @pytest.mark.parametrize(
