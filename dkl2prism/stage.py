@@ -25,13 +25,12 @@ from __future__ import annotations
 import functools
 import hashlib
 import time
-from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Protocol, TypeVar
 
 from dkl2prism.io.rundir import RunDir, stage_key
-from dkl2prism.report import Reporter
+from dkl2prism.report import ProgressCallback, Reporter
 
 __all__ = ["Stage", "StageContext", "code_digest", "file_digest", "run_stage", "stage_key", "tree_digest"]
 
@@ -55,7 +54,7 @@ class Stage(Protocol[I, A]):
 
     def describe(self, inputs: I) -> str: ...
 
-    def run(self, inputs: I, progress: Callable[..., None]) -> A: ...
+    def run(self, inputs: I, progress: ProgressCallback) -> A: ...
 
     def store(self, run_dir: RunDir, key: str, artifact: A) -> None: ...
 

@@ -55,7 +55,7 @@ from __future__ import annotations
 
 import dataclasses
 import time
-from collections.abc import Callable, Sequence
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -74,6 +74,7 @@ from dkl2prism.errors import ImdpError
 from dkl2prism.imdp import IMDP, SINK_ACTION
 from dkl2prism.imdp.rounding import room_below_one
 from dkl2prism.partition import Partition
+from dkl2prism.report import ProgressCallback
 
 OUTSIDE = "outside"
 TRUNCATED = "truncated"
@@ -86,7 +87,7 @@ REACH_TAIL_SHARE = 1e-2  # the per-side tail beyond the reach box is below trunc
 # names the cause (usually wide mean boxes) instead of exhausting memory later.
 MAX_TRANSITIONS = 100_000_000
 
-Progress = Callable[[str], None]  # receives one line of text per chunk (the project's convention)
+Progress = ProgressCallback  # a line of text per chunk, with the rows done of all (report.py)
 
 
 @dataclass(frozen=True)
@@ -279,7 +280,7 @@ def build_rows(
 
     bounds: arrays (n_actions, len(cells), n), the bounds of the posterior mean and posterior variance
     of f(x, a) over each of those cells; noise_var (n,) the system noise (total variance = posterior
-    + noise). ``progress`` receives a line "transition rows done/total (p %)" after each chunk.
+    + noise). ``progress`` receives a line "transition rows done/total (p %)" and done, total after each chunk.
     """
     t0 = time.perf_counter()
     N, n = partition.n_cells, partition.dim
@@ -340,7 +341,7 @@ def build_rows(
         if n_kept > MAX_TRANSITIONS:
             _too_many_transitions(n_kept, int(r1), R, m_hi - m_lo, index.step)
         if progress is not None:
-            progress(f"transition rows {int(r1)}/{R} ({100.0 * int(r1) / max(R, 1):.0f} %)")
+            progress(f"transition rows {int(r1)}/{R} ({100.0 * int(r1) / max(R, 1):.0f} %)", int(r1), R)
     if parts[0]:
         counts, col, lo, hi, lump_hi = (_join_and_clear(part) for part in parts)
     else:

@@ -9,13 +9,13 @@ reusable (below REUSE_MIN_SHARE of the transitions) every row is computed.
 from __future__ import annotations
 
 import dataclasses
-from collections.abc import Callable
 from dataclasses import dataclass
 from typing import TYPE_CHECKING
 
 from dkl2prism.config import Task
 from dkl2prism.errors import ImdpError
 from dkl2prism.imdp import IMDP
+from dkl2prism.report import ProgressCallback
 from dkl2prism.stage import ArrayStage, code_digest, stage_key
 
 if TYPE_CHECKING:
@@ -27,7 +27,7 @@ REUSE_MIN_SHARE = 0.5  # reuse a refined round's rows only when they hold half t
 
 
 def abstract(task: Task, partition: Partition, cb: PosteriorBounds,
-             progress: Callable[..., None] | None = None) -> IMDP:
+             progress: ProgressCallback | None = None) -> IMDP:
     """The IMDP of the partition from its cells' posterior bounds, every row computed."""
     from dkl2prism.abstraction import build_abstraction
 
@@ -36,7 +36,7 @@ def abstract(task: Task, partition: Partition, cb: PosteriorBounds,
 
 
 def abstract_refined(task: Task, plan: RoundPlan, cb: PosteriorBounds, previous: Round,
-                     progress: Callable[..., None] | None = None) -> IMDP:
+                     progress: ProgressCallback | None = None) -> IMDP:
     """The IMDP of a refined partition, reusing the previous round's rows where valid (module docstring)."""
     from dkl2prism.abstraction import assemble_imdp, rebuild_after_split, rows_of_imdp
     from dkl2prism.abstraction.builder import MAX_TRANSITIONS
@@ -85,7 +85,7 @@ class TransitionsStage(ArrayStage):
     def describe(self, i: TransitionsInputs) -> str:
         return f"{self.title} ({len(i.task.system.action_names)} actions × {i.plan.partition.n_cells} cells)"
 
-    def run(self, i: TransitionsInputs, progress: Callable[..., None]) -> IMDP:
+    def run(self, i: TransitionsInputs, progress: ProgressCallback) -> IMDP:
         if i.previous is None:
             return abstract(i.task, i.plan.partition, i.bounds, progress)
         return abstract_refined(i.task, i.plan, i.bounds, i.previous, progress)

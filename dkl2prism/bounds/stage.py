@@ -14,7 +14,6 @@ S-DKL, x1 output on an eighth of a cell: 0.055 wide from the parent's lines, 0.0
 
 from __future__ import annotations
 
-from collections.abc import Callable
 from dataclasses import dataclass
 from typing import TYPE_CHECKING, Any
 
@@ -22,6 +21,7 @@ import numpy as np
 
 from dkl2prism.bounds.artifact import PosteriorBounds
 from dkl2prism.bounds.crown import LinearRelaxation
+from dkl2prism.report import ProgressCallback
 from dkl2prism.stage import ArrayStage, code_digest, stage_key
 
 if TYPE_CHECKING:
@@ -59,7 +59,7 @@ def take_relaxation(r: LinearRelaxation, cells: np.ndarray) -> LinearRelaxation:
 
 def relax_boxes(model: Any, lo: np.ndarray, hi: np.ndarray, pieces: tuple[int, ...] | None = None,
                 parents: tuple[LinearRelaxation, ...] | None = None, parent: np.ndarray | None = None,
-                progress: Callable[..., None] | None = None) -> tuple[LinearRelaxation, ...] | None:
+                progress: ProgressCallback | None = None) -> tuple[LinearRelaxation, ...] | None:
     """CROWN relaxation of each action's network over the boxes [lo, hi] (None for the plain GP).
 
     ``pieces`` (the task's abstraction.relax_split; None = one box): each box's output box is also bounded
@@ -80,7 +80,7 @@ def relax_boxes(model: Any, lo: np.ndarray, hi: np.ndarray, pieces: tuple[int, .
             assert parent is not None
             out.append(child_relaxation(parents[a], ap.network, parent, lo, hi, pieces))
         if progress is not None:
-            progress(f"{a + 1}/{len(model.actions)} actions")
+            progress(f"{a + 1}/{len(model.actions)} actions", a + 1, len(model.actions))
     return tuple(out)
 
 
@@ -101,7 +101,7 @@ def child_relaxation(parent_relax: LinearRelaxation, network: Any, parent: np.nd
 
 def posterior_on_boxes(model: Any, lo: np.ndarray, hi: np.ndarray,
                        relaxations: tuple[LinearRelaxation, ...] | None,
-                       progress: Callable[..., None] | None = None) -> PosteriorBounds:
+                       progress: ProgressCallback | None = None) -> PosteriorBounds:
     """Posterior mean and variance bounds of every action over the boxes [lo, hi], using each action's
     relaxation of these boxes (or relaxing the network once itself where none is given)."""
     from dkl2prism.bounds.posterior import action_posterior_bounds
@@ -111,7 +111,7 @@ def posterior_on_boxes(model: Any, lo: np.ndarray, hi: np.ndarray,
         r = None if relaxations is None else relaxations[a]
         parts.append(action_posterior_bounds(ap, lo, hi, relaxation=r))
         if progress is not None:
-            progress(f"{a + 1}/{len(model.actions)} actions")
+            progress(f"{a + 1}/{len(model.actions)} actions", a + 1, len(model.actions))
     return PosteriorBounds.stack(parts)
 
 
@@ -144,7 +144,7 @@ class RelaxationStage(ArrayStage):
         new = "" if i.plan.n_kept == 0 else " new"
         return f"{self.title} of {len(i.model.actions)} networks over {i.plan.n_new}{new} cells"
 
-    def run(self, i: RelaxationInputs, progress: Callable[..., None]) -> NetworkRelaxations:
+    def run(self, i: RelaxationInputs, progress: ProgressCallback) -> NetworkRelaxations:
         P, new = i.plan.partition, _new_cells(i.plan)
         prev = None if i.previous is None else i.previous.relaxations
         fresh = relax_boxes(i.model, P.lower[new], P.upper[new], i.pieces, parents=prev,
@@ -192,7 +192,7 @@ class PosteriorStage(ArrayStage):
         arrays, _ = run_dir.load_stage(self.name, key)
         return PosteriorBounds.from_arrays(arrays)
 
-    def run(self, i: PosteriorInputs, progress: Callable[..., None]) -> PosteriorBounds:
+    def run(self, i: PosteriorInputs, progress: ProgressCallback) -> PosteriorBounds:
         P, new = i.plan.partition, _new_cells(i.plan)
         rel = i.relaxations.per_action
         new_rel = None if rel is None else tuple(take_relaxation(r, new) for r in rel)

@@ -8,7 +8,6 @@ under and an empty stage record for the manifest.
 from __future__ import annotations
 
 import dataclasses
-from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -16,6 +15,7 @@ from dkl2prism.config import Task
 from dkl2prism.data import Dataset, load_data_file, simulate, split_for_task
 from dkl2prism.io.atomic import atomic_write_text
 from dkl2prism.io.rundir import RunDir
+from dkl2prism.report import ProgressCallback
 from dkl2prism.stage import code_digest, file_digest, stage_key, tree_digest
 
 MODEL_DIR = "model"
@@ -41,7 +41,7 @@ def pretrained_dir(task: Task) -> Path | None:
     return p if p.is_absolute() or not task.source else Path(task.source).parent / p
 
 
-def learn(task: Task, data: Dataset | None = None, progress: Callable[..., None] | None = None) -> Any:
+def learn(task: Task, data: Dataset | None = None, progress: ProgressCallback | None = None) -> Any:
     """Train the task's model kind on its data (or load the pretrained model the task names)."""
     from dkl2prism.learning import load_model, train_model
 
@@ -75,7 +75,7 @@ class LearnStage:
             return f"loading the pretrained {task.model.kind} model from {pretrained_dir(task)}"
         return f"training {task.model.kind} ({len(task.system.action_names)} actions)"
 
-    def run(self, task: Task, progress: Callable[..., None]) -> Any:
+    def run(self, task: Task, progress: ProgressCallback) -> Any:
         return learn(task, progress=progress)
 
     def store(self, run_dir: RunDir, key: str, model: Any) -> None:

@@ -11,7 +11,6 @@ from __future__ import annotations
 
 import dataclasses
 import time
-from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
 
@@ -20,7 +19,7 @@ import numpy as np
 from dkl2prism.config import Task
 from dkl2prism.imdp import IMDP
 from dkl2prism.partition import Partition
-from dkl2prism.report import Reporter
+from dkl2prism.report import ProgressCallback, Reporter
 from dkl2prism.stage import ArrayStage, code_digest, stage_key
 from dkl2prism.strategy import NO_ACTION, StrategyTables
 
@@ -54,7 +53,7 @@ def make_dfa(task: Task) -> Any:
     return ltlf_to_dfa(task.formula, tuple(task.regions))
 
 
-def synthesize_round(task: Task, imdp: IMDP, dfa: Any, progress: Callable[..., None] | None = None) -> RoundStrategy:
+def synthesize_round(task: Task, imdp: IMDP, dfa: Any, progress: ProgressCallback | None = None) -> RoundStrategy:
     """Product with the DFA, Storm's robust strategy (improved and certified), p̌ and p̂ per (cell, DFA state)."""
     from dkl2prism.spec import build_product
     from dkl2prism.synthesis import synthesize
@@ -138,5 +137,5 @@ class SynthesisStage(ArrayStage):
             return "Storm robust synthesis, improved and certified"  # on the product IMDP × DFA, built first
         return f"Storm robust synthesis (precision {cfg.precision:g}), certified evaluation"
 
-    def run(self, i: SynthesisInputs, progress: Callable[..., None]) -> RoundStrategy:
+    def run(self, i: SynthesisInputs, progress: ProgressCallback) -> RoundStrategy:
         return synthesize_round(i.task, i.imdp, i.dfa, progress)
