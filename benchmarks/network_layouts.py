@@ -22,11 +22,11 @@ import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from dkl2prism import pipeline as pl  # noqa: E402
 from dkl2prism.bounds.crown import relax_network_split  # noqa: E402
 from dkl2prism.config import load_task  # noqa: E402
 from dkl2prism.data import split_for_task  # noqa: E402
 from dkl2prism.learning.networks import train_networks, train_networks_per_output  # noqa: E402
+from dkl2prism.learning.stage import load_data  # noqa: E402
 from dkl2prism.partition import grid_partition  # noqa: E402
 
 
@@ -40,7 +40,7 @@ def main() -> None:
                     help="layout:hidden pairs, e.g. shared:64,64,64,per_output:32,32")
     args = ap.parse_args()
     task = load_task(args.spec)
-    data = pl.load_data(task)
+    data = load_data(task)
     d_a, _d_pred, d_hold = split_for_task(data, task.data.n_per_action, task.data.n_pred, task.data.n_holdout,
                                           task.seed)
     x, y = d_a.for_action(args.action)

@@ -22,7 +22,8 @@ sys.path.insert(0, str(ROOT))
 from dkl2prism.config import load_task  # noqa: E402
 from dkl2prism.errors import Dkl2PrismError  # noqa: E402
 from dkl2prism.report import Reporter  # noqa: E402
-from dkl2prism.runner import print_summary_table, run_task  # noqa: E402
+from dkl2prism.runner import run_task  # noqa: E402
+from dkl2prism.summary import summary_table  # noqa: E402
 
 EXPERIMENTS = {
     # name: (spec, model kind, refinements, refine count[, synthesis.no_guarantee_action])
@@ -73,7 +74,7 @@ def main() -> None:
             }, indent=2) + "\n")
             continue
         wall = time.perf_counter() - t0
-        print(print_summary_table(run.summary))
+        print(summary_table(run.summary))
         result = dict(run.summary)
         result["wall_s"] = wall
         result["peak_rss_gb"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1e6

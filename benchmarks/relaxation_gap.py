@@ -21,12 +21,15 @@ import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from dkl2prism import pipeline as pl  # noqa: E402
+from dkl2prism.abstraction.stage import abstract  # noqa: E402
 from dkl2prism.bounds.crown import LinearRelaxation  # noqa: E402
+from dkl2prism.bounds.stage import posterior_on_boxes  # noqa: E402
 from dkl2prism.config import load_task  # noqa: E402
 from dkl2prism.learning import load_model  # noqa: E402
 from dkl2prism.partition import grid_partition  # noqa: E402
 from dkl2prism.report import Reporter  # noqa: E402
+from dkl2prism.summary import classify  # noqa: E402
+from dkl2prism.synthesis.stage import make_dfa, strategy_tables, synthesize_round  # noqa: E402
 
 
 def sampled_boxes(net: torch.nn.Module, lo: np.ndarray, hi: np.ndarray, points: int, seed: int
@@ -65,10 +68,11 @@ def main() -> None:
     print(f"sampled boxes in {time.perf_counter() - t0:.1f} s; median width (action 0) "
           f"{np.array2string(np.median(rels[0].out_hi - rels[0].out_lo, 0), precision=3)}")
     rep = Reporter(stream=sys.stderr)
-    cb = pl.bound_posteriors(model, P, tuple(rels))
-    imdp = pl.abstract(task, P, cb, rep)
-    tables, _, _ = pl.synthesize_round(task, P, imdp, pl.make_dfa(task), rep)
-    q = pl.classify(task, tables)
+    cb = posterior_on_boxes(model, P.lower, P.upper, tuple(rels), rep.progress("posterior_bounds"))
+    imdp = abstract(task, P, cb, rep.progress("transitions"))
+    dfa = make_dfa(task)
+    tables = strategy_tables(task, P, dfa, synthesize_round(task, imdp, dfa, rep.progress("synthesis")))
+    q = classify(task, tables)
     print(f"with sampled (unsound) network boxes: {imdp.n_transitions:,} transitions, Q^yes {100 * q['q_yes']:.2f} %, "
           f"Q^no {100 * q['q_no']:.2f} %, Q^? {100 * q['q_maybe']:.2f} % ({time.perf_counter() - t0:.0f} s)")
 

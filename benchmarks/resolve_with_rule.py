@@ -2,7 +2,7 @@
 
     .venv/bin/python benchmarks/resolve_with_rule.py RUN_DIR [--rule lowest] [--cells N ...]
 
-For each IMDP stage in RUN_DIR/stages/imdp (or those with the given cell counts): the product with the
+For each IMDP stage in RUN_DIR/stages/transitions (or those with the given cell counts): the product with the
 task's DFA, Storm's robust strategy with the rule, and Q^yes / Q^no / Q^? by volume. Used in BENCHMARKS.md
 to put the paper's accounting next to ours on the same abstractions (a full run with the rule would also
 refine differently).
@@ -20,11 +20,11 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from dkl2prism import pipeline as pl  # noqa: E402
 from dkl2prism.config import load_task  # noqa: E402
-from dkl2prism.runner import _imdp_from_arrays  # noqa: E402
+from dkl2prism.imdp import IMDP  # noqa: E402
 from dkl2prism.spec import build_product  # noqa: E402
 from dkl2prism.synthesis import synthesize  # noqa: E402
+from dkl2prism.synthesis.stage import make_dfa  # noqa: E402
 
 
 def main() -> None:
@@ -34,15 +34,16 @@ def main() -> None:
     ap.add_argument("--cells", type=int, nargs="*")
     args = ap.parse_args()
     task = load_task(args.run_dir / "task.toml")
-    dfa = pl.make_dfa(task)
+    dfa = make_dfa(task)
     thr = task.synthesis.threshold
-    stages = sorted(args.run_dir.glob("stages/imdp/*.json"), key=lambda f: json.loads(f.read_text())["meta"]["n_cells"])
+    stages = sorted(args.run_dir.glob("stages/transitions/*.json"),
+                    key=lambda f: json.loads(f.read_text())["meta"]["n_cells"])
     for f in stages:
         meta = json.loads(f.read_text())["meta"]
         if args.cells and meta["n_cells"] not in args.cells:
             continue
         with np.load(f.with_suffix(".npz")) as z:
-            imdp = _imdp_from_arrays({k: z[k] for k in z.files}, meta)
+            imdp = IMDP.from_arrays({k: z[k] for k in z.files}, meta)
         t0 = time.perf_counter()
         res = synthesize(build_product(imdp, dfa), precision=task.synthesis.precision,
                          no_guarantee_action=args.rule)

@@ -48,21 +48,21 @@ THRESHOLD = 0.95
 OLD_CERTIFY_MAX_STATES, OLD_CERTIFY_MAX_TRANSITIONS = 20_000, 2_000_000  # the old engine's certified path
 
 
+IMDP_STAGE_DIRS = ("transitions", "imdp")  # the transitions stage's folder; "imdp" in runs made before it
+
+
+def has_imdp_stages(run: Path) -> bool:
+    return any((run / "stages" / d).is_dir() for d in IMDP_STAGE_DIRS)
+
+
 def imdps_of_run(run: Path) -> list[IMDP]:
     """Every IMDP stage of a run directory, smallest first (the rounds, as refinement only adds cells)."""
     out = []
-    for npz in glob.glob(str(run / "stages" / "imdp" / "*.npz")):
-        meta = json.loads(Path(npz[:-4] + ".json").read_text())["meta"]
-        with np.load(npz) as z:
-            arrays = {k: z[k] for k in z.files}
-        props = tuple(meta["propositions"])
-        out.append(IMDP(
-            n_states=int(meta["n_states"]), action_names=tuple(meta["action_names"]), row_group=arrays["row_group"],
-            row_action=arrays["row_action"], row_ptr=arrays["row_ptr"], col=arrays["col"], lo=arrays["lo"],
-            hi=arrays["hi"], propositions=props, labels=tuple(arrays[f"label_{i}"] for i in range(len(props))),
-            n_cells=int(meta["n_cells"]), special_states={k: int(v) for k, v in meta["special_states"].items()},
-            check=False,
-        ))
+    for d in IMDP_STAGE_DIRS:
+        for npz in glob.glob(str(run / "stages" / d / "*.npz")):
+            meta = json.loads(Path(npz[:-4] + ".json").read_text())["meta"]
+            with np.load(npz) as z:
+                out.append(IMDP.from_arrays({k: z[k] for k in z.files}, meta))
     return sorted(out, key=lambda m: m.n_cells)
 
 
@@ -135,7 +135,7 @@ def certified_only(name: str) -> None:
     import dkl2prism
 
     run, spec, which = CASES[name]
-    if not (ROOT / run / "stages" / "imdp").is_dir():
+    if not has_imdp_stages(ROOT / run):
         print(f"{name}: {run} has no IMDP stages; skipped (make the run first)")
         return
     task = load_task(ROOT / spec)
@@ -154,7 +154,7 @@ def certified_only(name: str) -> None:
 def run_case(name: str) -> dict[str, Any] | None:
     run, spec, which = CASES[name]
     run_dir = ROOT / run
-    if not (run_dir / "stages" / "imdp").is_dir():
+    if not has_imdp_stages(run_dir):
         print(f"{name}: {run} has no IMDP stages; skipped (make the run first)")
         return None
     task = load_task(ROOT / spec)
