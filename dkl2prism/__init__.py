@@ -1,6 +1,7 @@
 """dkl2prism: from data to a controller with formal guarantees.
 
-Stages (one subpackage each, read ``pipeline.py`` for the whole method):
+Stages (one subpackage each; ``stage.py`` is the protocol they share, ``rounds.py`` one round of them,
+``runner.py`` the driver, docs/architecture.md the overview):
     systems, data   the problem: dynamics, noise, X, samples (x, u, x+)
     learning        GP / NN-GP / F-DKL / S-DKL models (+ limited variants), calibration
     partition       grid and refined partitions of X, point location
@@ -10,7 +11,8 @@ Stages (one subpackage each, read ``pipeline.py`` for the whole method):
     spec            LTLf → DFA (MONA), product IMDP × DFA
     synthesis       Storm robust strategy, lower/upper satisfaction probabilities
     strategy        Controller: continuous state → action, tracking the DFA
-    refine, validate, plots, io, cli
+    refinement      which cells to split next (ranking, look-ahead)
+    summary, validate, plots, io, export, cli
 
 Public verbs: ``load_task``, ``run_task``, ``load_run``; artifacts: ``Task`` (a ``Problem`` and the ``Method``
 that solves it), ``Run``, ``Controller``;
