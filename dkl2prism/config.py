@@ -76,7 +76,7 @@ class ModelConfig:
     lr: float = 1e-3
     gp_steps: int = 150  # Adam steps on the exact marginal likelihood
     gp_lr: float = 0.1
-    calibrate: bool = True  # held-out variance inflation so that 2σ coverage reaches nominal
+    calibrate: bool = True  # held-out additive variance floor so that 2σ coverage is honest (learning/calibration.py)
     coverage_required: float = 0.93
     pretrained: str | None = None  # a saved model directory (relative to the task file) to start from
 

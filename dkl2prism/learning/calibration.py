@@ -1,47 +1,36 @@
-"""Held-out variance inflation: make the model's 2σ intervals honest (docs/calibration.md).
+"""Held-out calibration: make the model's 2σ intervals honest (docs/calibration.md).
 
-Naive DKL is over-confident: the network feature map places distant states next to each other, so
-the GP believes it has data where it has none. The fix, per action a and output dimension j, is one
-inflation factor c_aj ≥ 1 on the latent variance, var_aj(x) -> c_aj var_aj(x), chosen on held-out
-noisy samples (x_i, y_i) that neither the network nor the GP saw.
+Naive DKL is over-confident: the network feature map places distant states next to each other, so the GP
+believes it has data where it has none. The fix applied (``model.calibrate = true``), per action a and
+output dimension j, is one *additive* variance floor v0_aj ≥ 0, var_aj(x) -> var_aj(x) + v0_aj, chosen on
+held-out noisy samples (x_i, y_i) that neither the network nor the GP saw. It only ever widens the model.
 
 A held-out target is y = f(x) + v with v ~ N(0, σ_v²) known, so a calibrated model predicts
-y - μ(x) ~ N(0, c var(x) + σ_v²). The sample i is covered at level c when
+y - μ(x) ~ N(0, var(x) + v0 + σ_v²). The floor is the larger of two held-out estimates:
 
-    |y_i - μ(x_i)| ≤ 2 sqrt(c var(x_i) + σ_v²)   ⇔   c ≥ c_i := ((y_i - μ(x_i))² / 4 - σ_v²) / var(x_i),
-
-(c_i = 0 when the residual is already inside the noise-only band; c_i = +inf when var(x_i) = 0 and it is
-not). The share covered is the empirical CDF of the c_i at c, so the smallest c reaching the nominal
-share q = 0.954 (a Gaussian's 2σ mass) is the ceil(q N)-th smallest c_i; we take c = max(1, that).
-Inflation only ever widens the model (c ≥ 1): calibration never makes a model tighter.
-
-Coverage is recorded honestly, by two-fold cross-fitting: the held-out set is split in two halves,
-c is chosen on one half and the coverage measured on the other (and vice versa); the recorded coverage
-is the mean of the two out-of-fold shares. The factor actually stored is chosen on the whole set. A
-model whose cross-fitted coverage is below ``ModelConfig.coverage_required`` in any (action, dim) is
-flagged (``calibrated_ok = False``); the pipeline warns loudly.
-
-The factor is capped at ``MAX_INFLATION``; a cap that binds means the model cannot be made honest by
-inflation alone and shows up as low coverage.
-
-A better fix, measured but not applied (it needs one more field in the posterior contract): an
-*additive* variance floor v0_aj ≥ 0, var(x) -> var(x) + v0_aj, the larger of two held-out estimates,
-
-    quantile: v0_i := max(0, (y_i - μ(x_i))² / 4 - σ_v² - var(x_i)),  v0_q = the ceil(q N)-th smallest v0_i;
+    quantile: v0_i := max(0, (y_i - μ(x_i))² / 4 - σ_v² - var(x_i)),  v0_q = the ceil(q N)-th smallest v0_i
+              (sample i is covered by the 2σ band at floor v0 iff v0 ≥ v0_i; q = 0.954, a Gaussian's 2σ mass);
     moment:   e_i := (y_i - μ(x_i))² - σ_v² - var(x_i),  v0_m = max(0, mean(e) + 2 sd(e) / sqrt(N)).
 
 The moment estimate matters because the 2σ test on *noisy* targets is weak when var ≪ σ_v²: a quantile
 of e + v is dominated by the noise v, while the mean of (y - μ)² - σ_v² estimates E[(f - μ)²] without
 bias (the known noise is subtracted exactly); the 2-standard-error margin makes it an upper confidence
-bound. Measured (docs/calibration.md set-up; S-DKL, action 0, 50,000 test points against f): 2D inflation
-err_σ 0.0296 / coverage 0.942; floor err_σ 0.0145 / coverage 0.967. Dubins: see the report.
+bound. Why an additive floor fits DKL: its error is mostly the frozen network's own error g(x) - f(x),
+which the GP cannot see (in feature space the training points are dense, so the posterior variance is
+small everywhere); that error has roughly constant size over X, an additive term.
 
-Why an additive floor fits DKL better: DKL's error is mostly the frozen network's own error
-g(x) - f(x), which the GP cannot see (in feature space the training points are dense, so the posterior
-variance is small everywhere). That error has roughly constant size over X, i.e. it is an additive
-term, and a multiplicative factor must blow the variance up far from data to cover it near data.
-``var_floor`` and its cross-fitted coverage are recorded so that the pipeline can switch once the
-contract has the field.
+Coverage is recorded honestly, by two-fold cross-fitting: the held-out set is split in two halves, the
+floor is chosen on one half and the coverage measured on the other (and vice versa); the recorded
+coverage is the mean of the two out-of-fold shares. The floor actually stored is chosen on the whole set.
+A model whose cross-fitted coverage is below ``ModelConfig.coverage_required`` in any (action, dim) is
+flagged (``calibrated_ok = False``); the run warns loudly.
+
+Measured and not applied: one multiplicative inflation factor c_aj ≥ 1 on the latent variance, the first
+fix tried (the smallest c covering the nominal share, c_i := ((y_i - μ(x_i))² / 4 - σ_v²) / var(x_i)). It
+looked honest on noisy held-out data but not against the true f (Dubins S-DKL 0.907, 5D S-DKL 0.834
+coverage; 2D S-DKL, action 0, 50,000 test points: inflation err_σ 0.0296 / coverage 0.942, floor err_σ
+0.0145 / coverage 0.967). :func:`calibrate_action` still computes it and its cross-fitted coverage for
+comparison; the record's ``inflation`` field is all ones (model files keep that field).
 """
 
 from __future__ import annotations
@@ -57,17 +46,17 @@ MAX_INFLATION = 1e6
 
 @dataclass(frozen=True)
 class CalibrationRecord:
-    """Per (action, output dimension) inflation factors and held-out 2σ coverage."""
+    """Per (action, output dimension) the calibration applied and the held-out 2σ coverage."""
 
-    inflation: np.ndarray  # (A, n) c ≥ 1 folded into var_scale (all ones when calibration is off)
-    holdout_coverage_raw: np.ndarray  # (A, n) held-out share covered with c = 1
-    holdout_coverage: np.ndarray  # (A, n) cross-fitted held-out share covered with the calibrated c
+    inflation: np.ndarray  # (A, n) the multiplicative factor folded into var_scale: all ones (module docstring)
+    holdout_coverage_raw: np.ndarray  # (A, n) held-out share covered by the uncalibrated model
+    holdout_coverage: np.ndarray  # (A, n) cross-fitted held-out share covered by the model as calibrated
     n_holdout: np.ndarray  # (A,) held-out points per action
     coverage_required: float
-    calibrated: bool  # was inflation applied
-    var_floor: np.ndarray | None = None  # (A, n) proposed additive floor (recorded, not applied)
+    calibrated: bool  # was the variance floor applied (model.calibrate)
+    var_floor: np.ndarray | None = None  # (A, n) the additive floor chosen on the held-out set (applied iff calibrated)
     holdout_coverage_floor: np.ndarray | None = None  # (A, n) cross-fitted coverage with the floor
-    # (A, n) mean of (y - μ)² / (c var + σ_v²) on the held-out set: ≈ 1 when honest, > 1 over-confident.
+    # (A, n) mean of (y - μ)² / (var + floor + σ_v²) on the held-out set: ≈ 1 when honest, > 1 over-confident.
     # Unlike the 2σ share it is not blinded by the noise when var ≪ σ_v² (see moment_floor).
     holdout_msr: np.ndarray | None = None
 

@@ -270,7 +270,6 @@ def train_model(model_cfg: ModelConfig, system: System, d_a: Dataset, d_pred: Da
 
     # Calibration on the held-out set.
     rng = np.random.default_rng(seed + 104_729)
-    infl = np.ones((n_act, n))
     cov_raw = np.zeros((n_act, n))
     cov_cal = np.zeros((n_act, n))
     floor = np.zeros((n_act, n))
@@ -296,12 +295,12 @@ def train_model(model_cfg: ModelConfig, system: System, d_a: Dataset, d_pred: Da
             msr[a] = mean_standardised_square(yh - mu, var, nv)
     actions = tuple(
         ActionPosterior(network=ap.network, dims=tuple(
-            dataclasses.replace(dp, var_scale=dp.out_scale**2 * float(infl[a, dp.dim]),
-                                var_floor=float(applied[a, dp.dim])) for dp in ap.dims
+            dataclasses.replace(dp, var_scale=dp.out_scale**2, var_floor=float(applied[a, dp.dim])) for dp in ap.dims
         ))
         for a, ap in enumerate(actions_raw)
     )
-    record = CalibrationRecord(inflation=infl, holdout_coverage_raw=cov_raw, holdout_coverage=cov_cal,
+    # inflation: all ones, no multiplicative factor is applied (calibration.py's docstring)
+    record = CalibrationRecord(inflation=np.ones((n_act, n)), holdout_coverage_raw=cov_raw, holdout_coverage=cov_cal,
                                n_holdout=n_hold, coverage_required=model_cfg.coverage_required,
                                calibrated=model_cfg.calibrate, var_floor=floor,
                                holdout_coverage_floor=cov_floor, holdout_msr=msr)
