@@ -15,6 +15,7 @@ and returns the :class:`Round`: what the next refinement and the outputs need.
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -88,8 +89,7 @@ def solve_round(task: Task, ctx: StageContext, model: Any, learn_key: str, dfa: 
     from dkl2prism.summary import round_summary
     from dkl2prism.synthesis.stage import SynthesisInputs, SynthesisStage, report_synthesis, strategy_tables
 
-    ctx.tag = "" if index == 0 else f" (round {index})"
-    ctx.seconds = {}
+    ctx = dataclasses.replace(ctx, tag="" if index == 0 else f" (round {index})", seconds={})  # this round's
     keys: dict[str, str] = {}
 
     def stage(st: Any, inputs: Any) -> Any:
