@@ -93,8 +93,8 @@ def solve_round(task: Task, ctx: StageContext, model: Any, learn_key: str, dfa: 
     keys: dict[str, str] = {}
 
     def stage(st: Any, inputs: Any) -> Any:
-        keys[st.name] = st.key(inputs)
-        return run_stage(st, inputs, ctx)
+        keys[st.name] = st.key(inputs)  # the next stage's (and round's) keys are built on it
+        return run_stage(st, inputs, ctx, keys[st.name])
 
     pieces = task.abstraction.relax_pieces(plan.partition.dim)
     relax_inputs = RelaxationInputs(model, learn_key, plan, previous, pieces)

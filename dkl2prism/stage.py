@@ -93,11 +93,12 @@ class StageContext:
     seconds: dict[str, float] = field(default_factory=dict)
 
 
-def run_stage(stage: Stage[Any, A], inputs: Any, ctx: StageContext) -> A:
-    """The stage's artifact: from the cache if its key is there, else computed and stored.
+def run_stage(stage: Stage[Any, A], inputs: Any, ctx: StageContext, key: str | None = None) -> A:
+    """The stage's artifact: from the cache if its key is there, else computed and stored. ``key``: the
+    stage's key of these inputs when the caller has it already (it is computed otherwise).
 
     A cached stage counts 0 s; a computed one its wall time (in ``ctx.seconds[stage.name]``)."""
-    key = stage.key(inputs)
+    key = stage.key(inputs) if key is None else key
     rep = ctx.reporter
     if (cached := stage.restore(ctx.run_dir, key, inputs)) is not None:
         with rep.stage(stage.name, stage.title + ctx.tag, cached=True):
