@@ -353,3 +353,69 @@ def test_the_lower_repair_accounts_for_self_loops():
     assert cert.repaired == 1 and cert.reset == 0 and cert.rounds <= 3
     assert 0.5 - 1e-9 < cert.values[4] <= 0.5
     assert check_lower_certificate(chain, n, np.array([0]), cert.values)
+
+
+def leaky_plateau(m: int = 20, eps: float = 1e-12) -> Product:
+    """A plateau of m states P_1..P_m (4 + i) of nearly equal value in front of a bottleneck B (4: accept
+    1/4, reject 3/4): "toward" (u0) moves to P_{i−1} (P_1 to B), "away" (u1) to P_{i+1} (P_m stays), both
+    leaking [ε, 2ε] to outside, so the plateau is an end component of the away actions but for the leak and
+    "away" loses only ≈ ε/2 against "toward". Apart from it, a slowly absorbed state G whose better action
+    (u1: a self-loop [0.98, 0.99], accept just above reject) has a Bellman residual that sets the global
+    margin η of the p* candidate far above that loss: the candidate fails along the plateau, where the
+    tied away-actions lead to states with more expected steps (the pinned task's gap 0.996)."""
+    rows: list[list[dict[int, tuple[float, float]]]] = [[{0: (0.25, 0.25), 1: (0.75, 0.75)}]]
+    for i in range(m):
+        s = 5 + i
+        prev, nxt = (4 if i == 0 else s - 1), min(s + 1, 4 + m)
+        rows.append([{prev: (1 - 2 * eps, 1 - eps), 2: (eps, 2 * eps)},
+                     {nxt: (1 - 2 * eps, 1 - eps), 2: (eps, 2 * eps)}])
+    g = 5 + m
+    rows.append([{0: (0.5, 0.5), 1: (0.5, 0.5)},
+                 {0: (0.0050000000005, 0.006), 1: (0.004, 0.0049999999995), g: (0.98, 0.99)}])
+    return product_from_rows(rows)
+
+
+def leaky_plateau_optimum(product: Product, m: int) -> list[Fraction]:
+    """The exact robust optimum of :func:`leaky_plateau` at B, P_1..P_m and G (Fractions of the float
+    bounds): "toward" is optimal on the plateau (away only delays, and every step leaks), so
+    V(P_i) = 1/4 q^i with q nature's least mass on the predecessor; V(G) = the larger of 1/2 and
+    min over the vertices of its self-looping row of p_accept / (1 − p_self)."""
+    def vertices(r: int) -> list[dict[int, Fraction]]:
+        a, b = product.row_ptr[r], product.row_ptr[r + 1]
+        lo = [Fraction(float(x)) for x in product.lo[a:b]]
+        hi = [Fraction(float(x)) for x in product.hi[a:b]]
+        return [dict(zip(product.col[a:b].tolist(), v)) for v in exact_vertices(lo, hi)]
+
+    q = min(v[4] for v in vertices(int(product.row_group[5])))  # P_1's toward row: mass on B
+    values = [Fraction(1, 4) * q ** i for i in range(m + 1)]
+    g = 5 + m
+    slow = min(v[0] / (1 - v[g]) for v in vertices(int(product.row_group[g]) + 1))
+    return [*values, max(Fraction(1, 2), slow)]
+
+
+def test_a_leaky_plateau_keeps_a_tight_optimum_bound():
+    """p* in a near end component of tied actions: the upper repair used to add η·h to every failing state
+    each round, which failed its predecessors again by more than their slack, crept for 200 rounds and gave
+    up at 1 (p* = 1 on the plateau, gap 0.75). Now p̌ ≤ exact ≤ p* with p* − p̌ < 1e-6 everywhere, no state
+    set to 1, and Storm at a tight precision and the reference solver agree."""
+    from dkl2prism.synthesis import storm
+
+    m = 20
+    product = leaky_plateau(m)
+    result = synthesize(product)
+    exact = leaky_plateau_optimum(product, m)
+    live = list(range(N_SINKS, product.n_states))
+    for s, value in zip(live, exact):
+        assert Fraction(float(result.p_lo[s])) <= value <= Fraction(float(result.p_star[s]))
+        assert float(result.p_star[s]) - float(result.p_lo[s]) < 1e-6
+    record = result.record()
+    assert record["certificate"]["states_set_to_one"] == 0 and record["optimality_gap_max"] < 1e-6
+    assert check_optimum_certificate(Rows.of(product), product.row_group, product.n_states, np.array([0]),
+                                     result.p_star)
+    model = storm.build_storm_model(product.row_group, product.row_ptr, product.col, product.lo, product.hi,
+                                    storm._labels(product))
+    _rows, storm_values, _ = storm._storm_strategy(model, product, 1e-12)
+    reference = reachability(product, [product.accept], tol=1e-15).values
+    for other in (storm_values, reference):
+        assert np.all(result.p_star[live] >= other[live] - 1e-12)
+        assert np.max(np.abs(result.p_lo[live] - other[live])) < 1e-6

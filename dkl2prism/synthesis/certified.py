@@ -40,9 +40,10 @@ uniqueness. B(u)(s) ≤ u(s) is checked with the float-sound upper bound of
 :func:`~dkl2prism.synthesis.bellman.min_upper`, for every action, from nature's greedy response to the
 final values (any distribution of the box bounds a minimum from above). The candidate is the final
 strategy's value plus η h, h its expected steps (same margin argument); states that fail are raised to
-their certified one-step value plus the margin for ``UPPER_REPAIR_ROUNDS`` rounds, then to 1. Where that
-leaves states at 1, a second candidate along the expected steps of tied actions is certified the same
-way, and the minimum of the two is returned (B(min(u, u')) ≤ min(B u, B u'): still a pre-fixed point).
+their certified one-step value (plus a margin relative to the excess, see :func:`certify_optimum_upper`)
+for ``UPPER_REPAIR_ROUNDS`` rounds, then to 1. Where that leaves states at 1, a second candidate along
+the expected steps of tied actions is certified the same way, and the minimum of the two is returned
+(B(min(u, u')) ≤ min(B u, B u'): still a pre-fixed point).
 """
 
 from __future__ import annotations
@@ -83,6 +84,7 @@ REPAIR_ROUNDS = 200  # lower repair rounds before failing states are set to 0 (e
 # tied actions this spreads like value iteration, so it gets more (cheap: only rows that see a raised
 # state are checked again) rounds before the rest is set to 1.
 UPPER_REPAIR_ROUNDS = 200
+REPAIR_MARGIN = 1e-6  # the upper repair raises a failing state by (1 + this) × its excess (plus 4 ulp)
 POLISH_LOSS = 1e-8  # above this largest shift η·w (100 × below the default precision), v is solved again (evaluate)
 MIN_SHIFT = 1e-13  # η of an evaluation with nothing to certify (no state reaches the target)
 
@@ -600,12 +602,18 @@ def certify_optimum_upper(full: Rows, row_group: np.ndarray, n: int, target: np.
             if not fail.any():
                 break
             moved |= fail
-            if rounds <= UPPER_REPAIR_ROUNDS:  # above the certified one-step value by the self-loop's share, plus η h
+            if rounds <= UPPER_REPAIR_ROUNDS:  # to the certified one-step value, the self-loop's share included
                 worst = row_top >= top[row_state[check]]
                 stay = np.zeros(n)
                 np.maximum.at(stay, row_state[check][worst], self_mass[check][worst])
                 raise_by = (top[fail] - u[fail]) / (1.0 - stay[fail])
-                u[fail] = np.minimum(1.0, u[fail] + raise_by * (1 + 1e-9) + eta * np.maximum(finite[fail], 1.0))
+                # The margin is relative to the excess (and a few units of rounding), never η h: in a near
+                # end component of tied actions (e.g. a plateau of equal values that leaks 1e-10 a step) a
+                # fixed margin raises every failing state by as much again each round, which fails its
+                # predecessors by that much more than their slack (v(s) − p_a·v ≈ 1e-13 there) and creeps
+                # to the give-up (the pinned task: 308 states at 1, gap 0.996); a margin that shrinks with
+                # the excess lets the raises die out (gap 7e-8 there). Any rule is sound: the check decides.
+                u[fail] = np.minimum(1.0, u[fail] + raise_by * (1 + REPAIR_MARGIN) + 4 * np.spacing(u[fail]))
             else:  # give up on what is left: 1 is always an upper bound
                 u[fail] = 1.0
             # a row's check can change only if one of its successors (or its own state) was raised
