@@ -72,7 +72,7 @@ def todays_engine(product: Product, precision: float = 1e-6) -> dict[str, Any]:
     transitions, Storm's early-stopped value iteration (no error bound) above."""
     t0 = time.perf_counter()
     product, _ = storm.lump_zero_lower_bounds(product)
-    labels = storm._labels(product)
+    labels = storm.product_labels(product)
     model = storm.build_storm_model(product.row_group, product.row_ptr, product.col, product.lo, product.hi,
                                     labels, "memory")
     t1 = time.perf_counter()
@@ -118,7 +118,7 @@ def storm_sweep_ns(product: Product) -> float:
 
     product, _ = storm.lump_zero_lower_bounds(product)
     model = storm.build_storm_model(product.row_group, product.row_ptr, product.col, product.lo, product.hi,
-                                    storm._labels(product), "auto")
+                                    storm.product_labels(product), "auto")
     times = []
     for k in (1, 11):
         prop = stormpy.parse_properties(f'Pmax=? [F<={k} "accept"]')[0]

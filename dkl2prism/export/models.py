@@ -35,7 +35,7 @@ import numpy as np
 from dkl2prism.export.bundle import ProductBundle
 from dkl2prism.imdp.drn import FLOAT_FMT, _drn_rows_text, _esc, _obj, interleave, row_chunks
 from dkl2prism.imdp.model import IMDP
-from dkl2prism.imdp.prism import _write_tra
+from dkl2prism.imdp.prism import write_tra
 from dkl2prism.io.atomic import atomic_path, atomic_write_text
 from dkl2prism.spec.product import ACCEPT, N_SINKS, OUTSIDE, REJECT, TRUNCATED
 
@@ -169,7 +169,7 @@ def write_prism(bundle: ProductBundle, model: IMDP, base: Path, kind: str) -> li
     "induced"), each atomically. Returns the paths."""
     tra, lab, sta = (base.with_name(base.name + ext) for ext in (".tra", ".lab", ".sta"))
     if kind == "product":
-        _write_tra(model, tra)
+        write_tra(model, tra)
     else:
         _write_idtmc_tra(model, tra)
     _write_lab(bundle, lab)

@@ -142,7 +142,9 @@ def _special_order(imdp: IMDP) -> list[tuple[str, int]]:
     return sorted(imdp.special_states.items(), key=lambda kv: kv[1])
 
 
-def _write_tra(imdp: IMDP, path: Path, drn_path: str | os.PathLike[str] | None = None) -> None:
+def write_tra(imdp: IMDP, path: Path, drn_path: str | os.PathLike[str] | None = None) -> None:
+    """The PRISM transitions file ``path`` (.tra) of ``imdp`` alone (:func:`write_prism` writes it with the
+    .lab and .sta files); with ``drn_path``, the DRN file too, in the same pass."""
     # the numbers are formatted by vectorised code (dkl2prism/imdp/textformat.py), byte-identical to '%.17g'
     from dkl2prism.imdp import textformat as tf
     from dkl2prism.imdp.drn import write_drn
@@ -238,7 +240,7 @@ def write_prism(imdp: IMDP, base_path: str | os.PathLike[str],
     edges = None if boxes is None or grid is None else grid_indices(*boxes, *grid)
     tra, lab, sta = prism_paths(base_path)
     cells = cells_path(base_path)
-    _write_tra(imdp, tra, drn_path)
+    write_tra(imdp, tra, drn_path)
     _write_lab(imdp, lab)
     _write_sta(imdp, sta, edges)
     if boxes is not None:

@@ -43,7 +43,9 @@ def box_bounds(model: Any, prev: Any, parent: np.ndarray, lo: np.ndarray, hi: np
     return posterior_on_boxes(model, lo, hi, relax)
 
 
-def _resolve(row_ptr: np.ndarray, lo: np.ndarray, hi: np.ndarray, v: np.ndarray, nature_min: bool) -> np.ndarray:
+def resolve_row_values(
+    row_ptr: np.ndarray, lo: np.ndarray, hi: np.ndarray, v: np.ndarray, nature_min: bool
+) -> np.ndarray:
     """Σ p·v of each row under nature's worst (min) or best (max) distribution within [lo, hi]:
     lower bounds first, then the remaining mass 1 − Σ lo poured into the successors in order of
     increasing (min) or decreasing (max) value, each up to its upper bound (rows with Σ lo ≤ 1 ≤ Σ hi).
@@ -112,8 +114,8 @@ def one_step_values(round_: Any, child_model: ChildModel, parent: np.ndarray, lo
         nxt = T.dfa_delta[src_state, T.cell_letter[cc]]
         v_lo = np.where(is_cell, v_lo_all[cc, nxt], 0.0)
         v_hi = np.where(is_cell, v_hi_all[cc, nxt], np.where(col == N, 0.0, 1.0))
-        lower[sl] = _resolve(block.row_ptr, block.lo, block.hi, v_lo, True).reshape(C, A)
-        upper[sl] = _resolve(block.row_ptr, block.lo, block.hi, v_hi, False).reshape(C, A)
+        lower[sl] = resolve_row_values(block.row_ptr, block.lo, block.hi, v_lo, True).reshape(C, A)
+        upper[sl] = resolve_row_values(block.row_ptr, block.lo, block.hi, v_hi, False).reshape(C, A)
     best_lo = lower.max(axis=1)
     best_hi = np.where(lower >= best_lo[:, None] - 1e-12, upper, -np.inf).max(axis=1)
     return best_lo, best_hi

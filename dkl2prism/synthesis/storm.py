@@ -370,7 +370,8 @@ def _build_via_umb(
     return model
 
 
-def _environment(precision: float) -> Any:
+def storm_environment(precision: float) -> Any:
+    """The Storm environment of every query here: robust value iteration to ``precision``, absolute stopping."""
     stormpy = _stormpy()
     env = stormpy.Environment()
     min_max = env.solver().min_max()
@@ -415,7 +416,7 @@ def check_reachability(
                           f"Got {mode!r} instead.")
     _check_precision(precision)
     prop = f'P{"max" if maximise else "min"}=? [F "{label}"]'
-    result = _check(model, prop, mode, _environment(precision), scheduler=True)
+    result = _check(model, prop, mode, storm_environment(precision), scheduler=True)
     return np.asarray(result.get_value_vector(), dtype=np.float64), result.get_scheduler()
 
 
@@ -448,7 +449,9 @@ def _induced(product: Product, rows: np.ndarray, labels: dict[str, np.ndarray], 
     )
 
 
-def _labels(product: Product) -> dict[str, np.ndarray]:
+def product_labels(product: Product) -> dict[str, np.ndarray]:
+    """The labels :func:`build_storm_model` gets for a product: its accepting sink, its failing states and
+    the initial product state of every cell."""
     return {
         "accept": np.array([product.accept]),
         "fail": np.sort(product.fail_states),
@@ -538,7 +541,7 @@ def _check_precision(precision: float, what: str = "precision of synthesis") -> 
 
 def _storm_strategy(model: Any, product: Product, precision: float) -> tuple[np.ndarray, np.ndarray, Any]:
     """Storm's robust Pmax [F accept]: its scheduler's row per state, its values, the raw result."""
-    result = _check(model, 'Pmax=? [F "accept"]', "ROBUST", _environment(precision), scheduler=True)
+    result = _check(model, 'Pmax=? [F "accept"]', "ROBUST", storm_environment(precision), scheduler=True)
     rows = _scheduler_rows(result.get_scheduler(), product.row_group)
     return rows, np.asarray(result.get_value_vector(), dtype=np.float64), result
 
@@ -548,7 +551,7 @@ def _uncertified_bounds(model: Any, product: Product, rows: np.ndarray, result: 
                         ) -> tuple[np.ndarray, np.ndarray]:
     """Storm's early-stopped value iteration for (p̌, p̂) of a strategy: sound in direction (each approaches
     its value from below) but with no error bound. Used only where the certified engine cannot run."""
-    env = _environment(precision)
+    env = storm_environment(precision)
     if changed:
         induced = _induced(product, rows, labels, builder)
     else:  # Storm's own interval DTMC of its scheduler (keeps state indices; ~50x faster than rebuilding)
@@ -605,7 +608,7 @@ def synthesize(
     full = full_original if product is original else Rows.of(product)
     if builder == "auto":
         builder = "umb" if product.n_transitions >= UMB_FROM_TRANSITIONS else "memory"
-    labels = _labels(product)
+    labels = product_labels(product)
     say(f"building Storm model: {product.n_states} states, {product.n_rows} choices, "
         f"{product.n_transitions} transitions")
     model = interruptible(  # seconds of C++ parsing on large products: interruptible like the checks
