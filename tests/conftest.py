@@ -1,12 +1,13 @@
+"""Fixtures shared by every test module: the repository root and the benchmark task of sys2d."""
+
 import os
-import sys
 from pathlib import Path
 
 import pytest
 
-ROOT = Path(__file__).resolve().parents[1]
+from tests.paths import ROOT
+
 os.environ.setdefault("MPLBACKEND", "Agg")
-sys.path.insert(0, str(ROOT))
 
 
 @pytest.fixture

@@ -19,10 +19,7 @@ import pytest
 
 from dkl2prism import cli
 from dkl2prism.cli import EXIT_BAD_INPUT, EXIT_INTERNAL, main
-
-FIXTURES = Path(__file__).resolve().parent / "fixtures"
-TINY = FIXTURES / "tiny.toml"
-TINY_DATA = FIXTURES / "tiny_data.toml"
+from tests.paths import FIXTURES, TINY, TINY_DATA
 
 # A hand-written IMDP (DRN, double intervals): state 0 can go to the goal state 1 or stay.
 HAND_DRN = (
@@ -194,7 +191,7 @@ def test_run_overrides_and_their_aliases(argv: list[str]) -> None:
     from dkl2prism.config import load_task
 
     args = cli.build_parser().parse_args(["run", str(TINY), *argv])
-    task = cli._with_overrides(load_task(TINY), args)
+    task = cli._with_overrides(load_task(TINY), args)  # private: `run`'s overrides, checked without running a task
     assert (task.model.kind, task.refine.rounds, task.refine.count) == ("f-dkl", 2, 7)
     assert task.problem == load_task(TINY).problem
 
@@ -654,7 +651,7 @@ def test_validate_is_refused_while_another_process_writes_the_run(capsys: pytest
                                                                   finished_run: Path, tmp_path: Path) -> None:
     """validate writes validation.json and plots into the run: it takes the run directory's lock, so it
     stops at once (exit 2, the holder's PID) while a run or export holds it, and writes nothing."""
-    from lock_holder import lock_held_by_another_process
+    from tests.lock_holder import lock_held_by_another_process
 
     run = run_copy(finished_run, tmp_path)
     with lock_held_by_another_process(run) as holder:

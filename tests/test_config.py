@@ -7,9 +7,7 @@ import pytest
 
 from dkl2prism.config import load_task
 from dkl2prism.errors import ConfigError
-
-ROOT = Path(__file__).resolve().parents[1]
-FIXTURES = ROOT / "tests" / "fixtures"
+from tests.paths import FIXTURES, ROOT
 
 BASE = """
 name = "t"

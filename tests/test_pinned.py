@@ -20,8 +20,8 @@ import dkl2prism
 from dkl2prism.config import load_task
 from dkl2prism.report import Reporter
 from dkl2prism.strategy import StrategyTables
+from tests.paths import PINNED
 
-PINNED = Path(__file__).resolve().parent / "fixtures" / "pinned.toml"
 DRN_SHA256 = "59485413d158f0d6bd7f1384e5bd89670845c411ee54cdba1c17c8444ca17ca4"
 # (Q^yes, Q^no) of the initial round and of refinement 1: exact multiples of a cell's share of X
 Q_VALUES = [(0.7060546875, 0.1748046875), (0.72412109375, 0.18115234375)]

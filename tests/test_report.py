@@ -20,9 +20,8 @@ import pytest
 
 from dkl2prism.cli import main
 from dkl2prism.report import LOGGER_NAME, Reporter
+from tests.paths import ROOT, TINY
 
-ROOT = Path(__file__).resolve().parents[1]
-TINY = Path(__file__).resolve().parent / "fixtures" / "tiny.toml"
 PACKAGE_LOG = logging.getLogger(LOGGER_NAME)
 
 

@@ -23,10 +23,8 @@ from dkl2prism.errors import Dkl2PrismError
 from dkl2prism.partition import Partition
 from dkl2prism.report import Reporter
 from dkl2prism.strategy import NO_ACTION, StrategyTables
+from tests.paths import TINY, TINY_DATA
 
-FIXTURES = Path(__file__).resolve().parent / "fixtures"
-TINY = FIXTURES / "tiny.toml"
-TINY_DATA = FIXTURES / "tiny_data.toml"
 ROUND_FIELDS = ("index", "cells", "states", "imdp_states", "actions", "transitions", "product_states", "q_yes", "q_no",
                 "q_maybe", "q_maybe_no_guarantee", "synthesis", "timings_s")
 ROUND_TIMINGS = ("relaxation", "posterior_bounds", "transitions", "product", "synthesis")

@@ -1,4 +1,6 @@
-"""The IMDP abstraction builder: every row brackets the true transition masses, truncation is sound."""
+"""The IMDP abstraction builder (abstraction/builder.py): every row brackets the true transition masses,
+truncation is sound, rebuilding after a split, and the transition budget (a clear error instead of
+exhausting memory; chunked joins change no row)."""
 
 from __future__ import annotations
 
@@ -16,15 +18,18 @@ from dkl2prism.abstraction import (
     assemble_imdp,
     build_abstraction,
     build_rows,
+    builder,
     rebuild_after_split,
     rows_of_imdp,
 )
+
+# the repair of one row's lower bounds, private to the builder: tested alone on purpose (no public call does only that)
 from dkl2prism.abstraction.builder import _make_room
 from dkl2prism.bounds import PosteriorBounds
 from dkl2prism.bounds.transitions import TINY
 from dkl2prism.errors import DataError, ImdpError
 from dkl2prism.imdp import IMDP, SINK_ACTION
-from dkl2prism.imdp.rounding import room_below_one as _room
+from dkl2prism.imdp.rounding import room_below_one
 from dkl2prism.partition import Partition, grid_partition
 from dkl2prism.systems import Box
 
@@ -312,13 +317,13 @@ def test_make_room_lowers_the_largest_lower_bound() -> None:
     lk = np.array([0.75, 0.25, 0.4])
     out_lo = np.array([TINY, 0.6])
     cnt = np.array([2, 1])
-    room = _room(np.array([1.0 + TINY, 1.0]), cnt)
+    room = room_below_one(np.array([1.0 + TINY, 1.0]), cnt)
     need = np.array([LUMP_EPSILON, LUMP_EPSILON])
     bad = room < need
     assert bad.all()
     lk2, out2 = _make_room(rk, lk, out_lo, cnt, bad, need - room + need)
     assert lk2[0] < 0.75 and lk2[1] == 0.25 and out2[1] < 0.6 and lk2[2] == 0.4
-    new_room = _room(np.array([lk2[0] + lk2[1] + out2[0], lk2[2] + out2[1]]), cnt)
+    new_room = room_below_one(np.array([lk2[0] + lk2[1] + out2[0], lk2[2] + out2[1]]), cnt)
     assert np.all(new_room >= need)
 
 
@@ -491,3 +496,39 @@ def test_hand_checked_two_cell_row() -> None:
     for (l_, u_), lo_, hi_ in zip(want, lo, hi):
         assert lo_ <= l_ and hi_ >= u_
         assert l_ - lo_ < 1e-10 * l_ and hi_ - u_ < 1e-10 * u_
+
+
+# ---------------------------------------------------------------------------------------------------
+# The transition budget: a clear error instead of exhausting memory, and chunked joins change nothing
+# ---------------------------------------------------------------------------------------------------
+
+
+def grid_and_boxes(width: float):
+    X = Box(np.array([0.0, 0.0]), np.array([2.0, 2.0]))
+    part = grid_partition(X, np.array([0.125, 0.125]), {"a": (Box(np.array([1.5, 1.5]), np.array([2.0, 2.0])),)})
+    c = part.centers
+    mean_lo = np.stack([c - width / 2, c[:, ::-1] - width / 2])
+    mean_hi = mean_lo + width
+    var_lo = np.full(mean_lo.shape, 1e-4)
+    return part, PosteriorBounds(mean_lo, mean_hi, var_lo, 2 * var_lo)
+
+
+def test_wide_mean_boxes_stop_with_a_clear_error(monkeypatch):
+    part, boxes = grid_and_boxes(1.0)
+    noise = np.array([1e-3, 1e-3])
+    full = build_abstraction(part, boxes, noise, ["u0", "u1"]).imdp
+    monkeypatch.setattr(builder, "MAX_TRANSITIONS", full.n_transitions // 4)
+    monkeypatch.setattr(builder, "CHUNK_PAIRS", 1 << 12)  # several chunks, so the check fires midway
+    with pytest.raises(ImdpError, match=r"more than .* transitions .* per row.*grid cells per dimension"):
+        build_abstraction(part, boxes, noise, ["u0", "u1"])
+
+
+def test_the_budget_and_chunked_joins_leave_the_rows_unchanged(monkeypatch):
+    part, boxes = grid_and_boxes(0.2)
+    noise = np.array([1e-3, 1e-3])
+    one = build_abstraction(part, boxes, noise, ["u0", "u1"]).imdp
+    monkeypatch.setattr(builder, "CHUNK_PAIRS", 1 << 10)
+    monkeypatch.setattr(builder, "MAX_TRANSITIONS", one.n_transitions)  # exactly at the budget: allowed
+    many = build_abstraction(part, boxes, noise, ["u0", "u1"]).imdp
+    for name in ("row_group", "row_ptr", "col", "lo", "hi"):
+        np.testing.assert_array_equal(getattr(one, name), getattr(many, name), err_msg=name)

@@ -15,7 +15,6 @@ import re
 from fractions import Fraction
 
 import numpy as np
-from test_synthesis_engine import exact_vertices
 
 from dkl2prism.abstraction import build_abstraction
 from dkl2prism.bounds import PosteriorBounds
@@ -23,6 +22,7 @@ from dkl2prism.bounds.transitions import TINY
 from dkl2prism.imdp.drn import write_drn
 from dkl2prism.partition import grid_partition
 from dkl2prism.systems import Box
+from tests.synthesis.test_certified import exact_vertices
 
 ENTRY_RE = re.compile(r"^\t\t(\d+) : \[([^,\]]+), ([^\]]+)\]$")
 STATE_RE = re.compile(r"^state (\d+)")
@@ -85,7 +85,7 @@ def test_the_counterexample_of_the_issue_is_sound_in_exact_arithmetic(tmp_path):
 def test_no_stored_lower_bound_exceeds_a_sampled_true_mass():
     """Random 2-D rows with tiny noise (many exits below TINY): every stored lower bound is ≥ TINY and
     below every sampled true mass; the moved entries' mass is covered by the lump."""
-    from test_abstraction import assert_rows_sound
+    from tests.abstraction.test_builder import assert_rows_sound
 
     rng = np.random.default_rng(5)
     part = grid_partition(Box(np.array([0.0, 0.0]), np.array([1.0, 1.0])), np.array([0.25, 0.25]), {})

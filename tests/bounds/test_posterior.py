@@ -278,6 +278,7 @@ def test_one_dimensional_grid_path_is_sound_and_tight() -> None:
 
 
 def test_range_reduce_matches_brute_force() -> None:
+    # the 1-D grid path's range reduction, private to bounds/grid1d.py: checked against brute force on purpose
     from dkl2prism.bounds.grid1d import _range_reduce
 
     rng = np.random.default_rng(19)
@@ -313,6 +314,7 @@ def test_fast_sub_box_bounds_match_dense_reference_and_are_sound(kind: str) -> N
     """The (S, m)-per-coordinate sub-box bounds (the default path) equal the (S, m, p) reference form up to
     rounding far inside the margins, and contain the standardised mean and variance at 1.2e5 sampled
     points of random sub-boxes (both with and without the attained-value evaluation)."""
+    # the fast sub-box path and its dense reference, private to bounds/: compared with each other on purpose
     from dkl2prism.bounds.enclosures import _bound_subboxes, _prepare
     from dkl2prism.bounds.reference import _bound_subboxes_dense, _mean_at
 
@@ -352,6 +354,7 @@ def test_reduced_enclosures_are_sound_and_contain_the_full_bounds(kind: str) -> 
     """Branch and bound leaves out the term-by-term mean enclosures and the variance on some halves. Each
     reduced form still contains the mean at 4e4 sampled points, is never tighter than the full form (it is
     an intersection of fewer enclosures), and the full form reports which enclosure won as the reference."""
+    # the fast sub-box path and its dense reference, private to bounds/: compared with each other on purpose
     from dkl2prism.bounds.enclosures import _bound_subboxes, _prepare
     from dkl2prism.bounds.reference import _bound_subboxes_dense, _mean_at
 

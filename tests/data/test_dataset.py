@@ -8,8 +8,8 @@ import pytest
 from dkl2prism.data import Dataset, load_data_file, simulate, split_for_task
 from dkl2prism.errors import DataError
 from dkl2prism.systems import load_system
+from tests.paths import ROOT
 
-ROOT = Path(__file__).resolve().parents[1]
 SYS2D = load_system(ROOT / "models" / "sys2d.py")
 
 

@@ -14,7 +14,6 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from prism_cli import require_prism, run_prism
 
 from dkl2prism.cli import EXIT_BAD_INPUT, main
 from dkl2prism.export import load_bundle
@@ -23,8 +22,9 @@ from dkl2prism.export.strategy import read_strategy_csv
 from dkl2prism.imdp.drn import read_drn
 from dkl2prism.io.rundir import LOCK
 from dkl2prism.strategy import StrategyTables
+from tests.paths import TINY
+from tests.prism_cli import require_prism, run_prism
 
-TINY = Path(__file__).resolve().parent / "fixtures" / "tiny.toml"
 PRODUCT_FILES = ("product.drn", "product.tra", "product.lab", "product.sta", "product.props")
 INDUCED_FILES = ("induced.drn", "induced.tra", "induced.lab", "induced.sta", "induced.props")
 STRATEGY_FILES = ("strategy.csv", "strategy.sched")
@@ -81,9 +81,13 @@ def storm_model(path: Path):  # noqa: ANN201
 
 
 def storm_values(model, prop: str, mode: str) -> np.ndarray:  # noqa: ANN001
-    from dkl2prism.synthesis.storm import _check, _environment
+    import stormpy
 
-    return np.asarray(_check(model, prop, mode, _environment(1e-14)).get_value_vector(), dtype=np.float64)
+    from dkl2prism.synthesis.storm import storm_environment
+
+    result = stormpy.model_checking(model, stormpy.parse_properties(prop)[0], environment=storm_environment(1e-14),
+                                    uncertainty_resolution_mode=getattr(stormpy.UncertaintyResolutionMode, mode))
+    return np.asarray(result.get_value_vector(), dtype=np.float64)
 
 
 def csv_of(directory: Path) -> dict[str, np.ndarray]:
@@ -137,10 +141,10 @@ def test_every_file_is_written_and_reads_back(run_dir: Path, exported: Path) -> 
 def test_scheduler_file_is_storms_own_text(exported: Path) -> None:
     import stormpy.developer.storage as st
 
-    from dkl2prism.synthesis.storm import _check, _environment
+    from dkl2prism.synthesis.storm import check_reachability
 
     model = storm_model(exported / "product.drn")
-    scheduler = _check(model, 'Pmax=? [F "accept"]', "ROBUST", _environment(1e-6), scheduler=True).get_scheduler()
+    _, scheduler = check_reachability(model, "accept", "ROBUST", 1e-6)
     choice = st.SchedulerChoice.instantiations[(float,)]
     for s, c in enumerate(csv_of(exported)["choice"].tolist()):  # tiny model: a loop is fine in a test
         scheduler.set_choice(choice(c), s)

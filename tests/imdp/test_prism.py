@@ -10,8 +10,6 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from prism_cli import read_vector, results, run_prism
-from test_imdp_io import assert_same_imdp, random_imdp
 
 from dkl2prism.abstraction import build_abstraction
 from dkl2prism.bounds import PosteriorBounds
@@ -21,6 +19,8 @@ from dkl2prism.imdp.drn import write_drn
 from dkl2prism.imdp.prism import GRID_TOLERANCE, box_grid, cells_path, grid_indices, read_prism, write_prism
 from dkl2prism.partition import Partition, grid_partition
 from dkl2prism.systems import Box
+from tests.imdp.test_drn import assert_same_imdp, random_imdp
+from tests.prism_cli import read_vector, results, run_prism
 
 try:
     import stormpy
@@ -201,11 +201,11 @@ def test_sta_cell_variable_must_be_the_state_index(tmp_path: Path) -> None:
 
 def storm_values(imdp: IMDP, path: Path, prop: str, mode: str) -> np.ndarray:
     """Storm's per-state values of ``prop`` on the DRN of ``imdp``, nature resolving by ``mode``."""
-    from dkl2prism.synthesis.storm import _environment
+    from dkl2prism.synthesis.storm import storm_environment
 
     model = stormpy.build_model_from_drn[stormpy.Interval](str(write_drn(imdp, path)),
                                                            options=stormpy.io.DirectEncodingParserOptions())
-    res = stormpy.model_checking(model, stormpy.parse_properties(prop)[0], environment=_environment(1e-10),
+    res = stormpy.model_checking(model, stormpy.parse_properties(prop)[0], environment=storm_environment(1e-10),
                                  uncertainty_resolution_mode=getattr(stormpy.UncertaintyResolutionMode, mode))
     return np.array([res.get_value(s) for s in range(imdp.n_states)])
 

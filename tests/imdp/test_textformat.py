@@ -1,21 +1,20 @@
 """Vectorised number text (dkl2prism/imdp/textformat.py) is byte-identical to Python's '%.17g' / '%d', and
-the DRN and .tra files written with it are byte-identical to the former %-format writer's (kept here, tiny,
-as the oracle; benchmarks/export_speed.py times it against the new writer)."""
+the DRN and .tra files written with it are byte-identical to the former %-format writer's (kept tiny as the
+oracle in tests/imdp/percent_writer.py; benchmarks/export_speed.py times it against the new writer)."""
 
 from __future__ import annotations
 
 import os
-from collections.abc import Iterator
 from pathlib import Path
 
 import numpy as np
 import pytest
-from test_imdp_io import assert_same_imdp, random_imdp
 
 from dkl2prism.imdp import textformat as tf
+
+# the row-text wrapper of write_drn and its name pieces, private to dkl2prism/imdp/drn.py: one test checks
+# that the wrapper keeps its signature (the oracle in percent_writer.py reuses the same pieces)
 from dkl2prism.imdp.drn import (
-    _drn_header,
-    _drn_model_header,
     _drn_rows_text,
     _esc,
     _obj,
@@ -26,70 +25,9 @@ from dkl2prism.imdp.drn import (
     write_drn,
 )
 from dkl2prism.imdp.model import IMDP
-from dkl2prism.imdp.prism import _write_tra, read_prism, write_prism
-
-# ---------------------------------------------------------------------------------------------------
-# The oracle: the %-format writer as it was before textformat
-# ---------------------------------------------------------------------------------------------------
-
-F = "%.17g"
-
-
-def _flat(*columns: np.ndarray) -> tuple[object, ...]:
-    out: list[object] = [None] * (len(columns[0]) * len(columns))
-    for j, c in enumerate(columns):
-        out[j :: len(columns)] = c.tolist()
-    return tuple(out)
-
-
-def reference_drn_text(imdp: IMDP) -> str:
-    """The whole DRN file as the %-format writer produced it."""
-    return "".join(reference_drn_chunks(imdp))
-
-
-def reference_tra_text(imdp: IMDP) -> str:
-    """The whole .tra file as the %-format writer produced it."""
-    return "".join(reference_tra_chunks(imdp))
-
-
-def reference_drn_chunks(imdp: IMDP) -> Iterator[str]:
-    parts = [_drn_header(imdp)]
-    if imdp.cell_lower is not None and imdp.cell_upper is not None:
-        n = imdp.cell_lower.shape[1]
-        cols = [np.arange(imdp.n_cells)]
-        for d in range(n):
-            cols += [imdp.cell_lower[:, d], imdp.cell_upper[:, d]]
-        parts.append(("//#box %d" + (" " + F) * (2 * n) + "\n") * imdp.n_cells % _flat(*cols))
-    parts.append(_drn_model_header(imdp))
-    state_lines = _obj([f"state {s}" for s in range(imdp.n_states)]) + state_label_strings(imdp, True) + "\n"
-    action_lines = _obj([f"\taction {_esc(imdp.action_name(a))}\n" for a in range(-1, len(imdp.action_names))])
-    entry = "\t\t%d : [" + F + ", " + F + "]\n"
-    for r0, r1 in row_chunks(imdp.row_ptr, imdp.n_rows):
-        counts = np.diff(imdp.row_ptr[r0 : r1 + 1])
-        rows = action_lines[imdp.row_action[r0:r1] + 1] + np.full(r1 - r0, entry, dtype=object) * counts
-        first = imdp.row_group[:-1]
-        starts = first[(first >= r0) & (first < r1)]
-        states = np.searchsorted(imdp.row_group, starts, side="right") - 1
-        rows[starts - r0] = state_lines[states] + rows[starts - r0]
-        e0, e1 = int(imdp.row_ptr[r0]), int(imdp.row_ptr[r1])
-        parts.append("".join(rows.tolist()) % _flat(imdp.col[e0:e1], imdp.lo[e0:e1], imdp.hi[e0:e1]))
-        yield "".join(parts)
-        parts = []
-    yield "".join(parts)
-
-
-def reference_tra_chunks(imdp: IMDP) -> Iterator[str]:
-    row_state = imdp.row_state
-    choice = np.arange(imdp.n_rows) - imdp.row_group[row_state]
-    names = _obj([_esc(imdp.action_name(a)) for a in range(-1, len(imdp.action_names))])
-    yield f"{imdp.n_states} {imdp.n_rows} {imdp.n_transitions}\n"
-    for r0, r1 in row_chunks(imdp.row_ptr, imdp.n_rows):
-        head = (row_state[r0:r1].astype(str).astype(object) + " " + choice[r0:r1].astype(str).astype(object)
-                + (" %d [" + F + "," + F + "] ") + names[imdp.row_action[r0:r1] + 1] + "\n")
-        template = "".join((head * np.diff(imdp.row_ptr[r0 : r1 + 1])).tolist())
-        e0, e1 = int(imdp.row_ptr[r0]), int(imdp.row_ptr[r1])
-        yield template % _flat(imdp.col[e0:e1], imdp.lo[e0:e1], imdp.hi[e0:e1])
-
+from dkl2prism.imdp.prism import read_prism, write_prism, write_tra
+from tests.imdp.percent_writer import F, reference_drn_text, reference_tra_text
+from tests.imdp.test_drn import assert_same_imdp, random_imdp
 
 # ---------------------------------------------------------------------------------------------------
 # Numbers
@@ -211,7 +149,7 @@ def test_drn_and_tra_files_are_byte_identical_to_the_percent_writer(tmp_path: Pa
     write_drn(imdp, tmp_path / "b.drn", tra_path=tmp_path / "b.tra")
     assert (tmp_path / "b.drn").read_bytes() == (tmp_path / "a.drn").read_bytes()
     assert (tmp_path / "b.tra").read_bytes() == (tmp_path / "a.tra").read_bytes()
-    _write_tra(imdp, tmp_path / "c.tra")
+    write_tra(imdp, tmp_path / "c.tra")
     assert (tmp_path / "c.tra").read_bytes() == (tmp_path / "a.tra").read_bytes()
     # read back bit-identically
     assert_same_imdp(read_drn(tmp_path / "b.drn"), imdp)
@@ -251,5 +189,5 @@ def test_drn_and_prism_in_one_pass_write_the_same_files(tmp_path: Path) -> None:
     assert (tmp_path / "b.drn").read_bytes() == (tmp_path / "a.drn").read_bytes()
     for a, b in zip(separate, together[1:]):
         assert b.read_bytes() == a.read_bytes(), b.name
-    _write_tra(imdp, tmp_path / "c.tra")  # the one-pass mode ended with the call
+    write_tra(imdp, tmp_path / "c.tra")  # the one-pass mode ended with the call
     assert not (tmp_path / "c.drn").exists()

@@ -1,4 +1,6 @@
-"""Atomic writes and the run directory: nothing half-written, every bad directory named, stage cache exact."""
+"""The run directory (io/rundir.py): every bad directory named, the stage cache exact, stage keys, the lock.
+
+Atomic writes are in tests/io/test_atomic.py."""
 
 from __future__ import annotations
 
@@ -14,66 +16,11 @@ from dkl2prism.errors import RunDirError
 from dkl2prism.io import (
     RUN_FORMAT_VERSION,
     RunDir,
-    atomic_path,
-    atomic_write_bytes,
-    atomic_write_text,
     load_summary,
     stage_key,
 )
-from dkl2prism.io.atomic import TMP_PREFIX
 
 CONFIG = 'name = "t"\nsystem = "sys2d"\n'
-
-
-def leftovers(d: Path) -> list[Path]:
-    return [p for p in d.rglob("*") if p.name.startswith(TMP_PREFIX)]
-
-
-# ---------------------------------------------------------------------------------------------------
-# atomic writes
-# ---------------------------------------------------------------------------------------------------
-
-
-def test_atomic_write_text_and_bytes(tmp_path: Path) -> None:
-    atomic_write_text(tmp_path / "a.txt", "héllo\n")
-    atomic_write_bytes(tmp_path / "b.bin", b"\x00\x01")
-    assert (tmp_path / "a.txt").read_text(encoding="utf-8") == "héllo\n"
-    assert (tmp_path / "b.bin").read_bytes() == b"\x00\x01"
-    atomic_write_text(tmp_path / "a.txt", "second")
-    assert (tmp_path / "a.txt").read_text() == "second"
-    assert not leftovers(tmp_path)
-    # the umask applies as for open(): not the 0600 of tempfile.mkstemp
-    mask = os.umask(0)
-    os.umask(mask)
-    assert (tmp_path / "a.txt").stat().st_mode & 0o777 == 0o666 & ~mask
-
-
-def test_interrupted_write_leaves_no_file(tmp_path: Path) -> None:
-    target = tmp_path / "out.txt"
-    with pytest.raises(KeyboardInterrupt):
-        with atomic_path(target) as tmp:
-            tmp.write_text("half of it")
-            raise KeyboardInterrupt
-    assert not target.exists()
-    assert not leftovers(tmp_path)
-
-
-def test_interrupted_overwrite_keeps_the_old_file(tmp_path: Path) -> None:
-    target = tmp_path / "out.txt"
-    atomic_write_text(target, "complete old version")
-    with pytest.raises(RuntimeError, match="boom"):
-        with atomic_path(target) as tmp:
-            tmp.write_text("partial new")
-            raise RuntimeError("boom")
-    assert target.read_text() == "complete old version"
-    assert not leftovers(tmp_path)
-
-
-def test_atomic_path_works_with_savez_file_objects(tmp_path: Path) -> None:
-    with atomic_path(tmp_path / "x.npz") as tmp, open(tmp, "wb") as f:
-        np.savez(f, a=np.arange(3))
-    with np.load(tmp_path / "x.npz") as z:
-        assert z["a"].tolist() == [0, 1, 2]
 
 
 # ---------------------------------------------------------------------------------------------------
@@ -291,9 +238,8 @@ def test_load_summary_without_summary(tmp_path: Path) -> None:
 def test_a_second_writer_is_refused_at_once_and_a_dead_holder_leaves_no_lock(tmp_path: Path) -> None:
     import time
 
-    from lock_holder import lock_held_by_another_process
-
     from dkl2prism.io.rundir import unlock_run_dir
+    from tests.lock_holder import lock_held_by_another_process
 
     path = tmp_path / "run"
     finished_run(path)

@@ -1,10 +1,10 @@
-"""Learning stage: shapes, determinism, save/load, posterior formulas, accuracy and calibration."""
+"""Learned models (learning/): shapes, determinism, save/load, posterior formulas, accuracy and calibration,
+and the small trained model shipped in models/ (it loads, is calibrated and predicts sensibly)."""
 
 from __future__ import annotations
 
 import dataclasses
 import json
-from pathlib import Path
 
 import gpytorch
 import numpy as np
@@ -12,7 +12,7 @@ import pytest
 import torch
 from torch import nn
 
-from dkl2prism.config import MODEL_KINDS, ModelConfig
+from dkl2prism.config import MODEL_KINDS, ModelConfig, load_task
 from dkl2prism.data import simulate, split_for_task
 from dkl2prism.errors import CalibrationWarning, ConfigError, DataError, RunDirError
 from dkl2prism.learning import accuracy_report, format_accuracy_table, load_model, train_model
@@ -28,8 +28,8 @@ from dkl2prism.learning.calibration import (
 from dkl2prism.learning.gp import GPHyper, make_batch_gp, posterior_arrays
 from dkl2prism.learning.networks import train_networks
 from dkl2prism.systems import load_system
+from tests.paths import ROOT
 
-ROOT = Path(__file__).resolve().parents[1]
 FAST = ModelConfig(kind="s-dkl", hidden=(32, 32), epochs=40, batch_size=64, gp_steps=60, gp_lr=0.1)
 
 
@@ -392,6 +392,8 @@ def test_uncalibrated_model_flagged(sys2d, splits, paper_models):
 
 def test_run_accuracy_variants_agree_with_accuracy_report(sys2d, paper_models):
     """The calibrated figures equal accuracy_report on the calibrated model (one shared prediction)."""
+    # the test points and figures shared by accuracy_report and run_accuracy, private to learning/accuracy.py:
+    # the test checks on purpose that both entries compute the same figures from one prediction
     from dkl2prism.learning.accuracy import _figures, _test_points
 
     m = paper_models["s-dkl"]
@@ -412,3 +414,21 @@ def test_stable_hyper_adds_noise_only_when_needed():
     alpha, chol = posterior_arrays(z, np.array([1.0, 1.0, 0.0]), h)
     assert np.all(np.isfinite(alpha)) and np.all(np.isfinite(chol))
     assert stable_hyper(z, GPHyper(1.0, 1.0, 0.1)).noise == 0.1
+
+
+# ---------------------------------------------------------------------------------------------------
+# The small trained model shipped in models/
+# ---------------------------------------------------------------------------------------------------
+
+
+def test_shipped_sys2d_model_loads_and_predicts():
+    task = load_task(ROOT / "specs" / "sys2d_phi2_pretrained.toml")
+    m = load_model(ROOT / "models" / "sys2d_s-dkl")
+    assert m.kind == "s-dkl" and m.action_names == task.system.action_names
+    assert m.calibrated_ok
+    x = np.random.default_rng(0).uniform(-2, 2, (2000, 2))
+    for a in range(4):
+        mu, var = m.predict(x, a)
+        err = np.abs(mu - task.system.mean_step(x, a))
+        assert err.max() < 0.2 and np.all(var > 0)
+        assert np.mean(err <= 2 * np.sqrt(var)) > 0.9  # calibrated against the true f

@@ -9,7 +9,6 @@ sampling and the learning stage end to end.
 from __future__ import annotations
 
 import dataclasses
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -30,8 +29,7 @@ from dkl2prism.learning.networks import (
 )
 from dkl2prism.summary import network_record
 from dkl2prism.systems import load_system
-
-ROOT = Path(__file__).resolve().parents[1]
+from tests.paths import ROOT
 
 
 def _random_net(sizes: list[int], seed: int) -> nn.Sequential:

@@ -1,13 +1,11 @@
 """Partitions: grid labels, point location on grids and refined partitions, controller tables."""
 
-from pathlib import Path
 
 import numpy as np
 
 from dkl2prism.config import load_task
 from dkl2prism.partition import grid_partition
-
-ROOT = Path(__file__).resolve().parents[1]
+from tests.paths import ROOT
 
 
 def _part():

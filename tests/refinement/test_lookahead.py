@@ -3,7 +3,6 @@ the priority h, the choice of cells, and the look-ahead on the tiny fixture task
 
 from __future__ import annotations
 
-from pathlib import Path
 from types import SimpleNamespace
 from typing import Any
 
@@ -13,11 +12,10 @@ from scipy.optimize import linprog
 
 from dkl2prism.partition import grid_partition
 from dkl2prism.refinement import ChildModel, one_step_values, priority, refine_partition, scores, split_outlook
-from dkl2prism.refinement.lookahead import _resolve, halves
+from dkl2prism.refinement.lookahead import halves, resolve_row_values
 from dkl2prism.refinement.ranking import decided_neighbour_share
 from dkl2prism.systems import Box
-
-TINY = Path(__file__).resolve().parent / "fixtures" / "tiny.toml"
+from tests.paths import TINY
 
 
 class _Tables:
@@ -33,17 +31,17 @@ def _grid_round(p_lo: np.ndarray, p_hi: np.ndarray, shape: tuple[int, int] = (4,
     return SimpleNamespace(partition=P, tables=_Tables(p_lo, p_hi), relaxations=None)
 
 
-def test_resolve_hand_checked() -> None:
+def test_resolve_row_values_hand_checked() -> None:
     # one row, successor values 0, 0.5, 1 with intervals [0.1, 0.6], [0.2, 0.5], [0.1, 0.7]
     row_ptr = np.array([0, 3])
     lo, hi, v = np.array([0.1, 0.2, 0.1]), np.array([0.6, 0.5, 0.7]), np.array([0.0, 0.5, 1.0])
     # nature minimises: 0.6 free mass, first to value 0 (0.5 slack), then 0.1 to value 0.5 → p = (0.6, 0.3, 0.1)
-    assert _resolve(row_ptr, lo, hi, v, True)[0] == pytest.approx(0.6 * 0 + 0.3 * 0.5 + 0.1 * 1.0)
+    assert resolve_row_values(row_ptr, lo, hi, v, True)[0] == pytest.approx(0.6 * 0 + 0.3 * 0.5 + 0.1 * 1.0)
     # nature maximises: first to value 1 (0.6 slack) → p = (0.1, 0.2, 0.7)
-    assert _resolve(row_ptr, lo, hi, v, False)[0] == pytest.approx(0.2 * 0.5 + 0.7 * 1.0)
+    assert resolve_row_values(row_ptr, lo, hi, v, False)[0] == pytest.approx(0.2 * 0.5 + 0.7 * 1.0)
 
 
-def test_resolve_matches_a_linear_programme() -> None:
+def test_resolve_row_values_matches_a_linear_programme() -> None:
     rng = np.random.default_rng(3)
     lens = rng.integers(1, 7, size=40)
     row_ptr = np.concatenate([[0], np.cumsum(lens)])
@@ -58,7 +56,7 @@ def test_resolve_matches_a_linear_programme() -> None:
         v.append(np.full(n, rng.uniform()) if len(v) % 3 == 0 else rng.uniform(0.0, 1.0, n))
     lo_a, hi_a, v_a = np.concatenate(lo), np.concatenate(hi), np.concatenate(v)
     for nature_min in (True, False):
-        got = _resolve(row_ptr, lo_a, hi_a, v_a, nature_min)
+        got = resolve_row_values(row_ptr, lo_a, hi_a, v_a, nature_min)
         for r, n in enumerate(lens):
             s = slice(int(row_ptr[r]), int(row_ptr[r + 1]))
             sign = 1.0 if nature_min else -1.0

@@ -1,4 +1,7 @@
-"""Storm synthesis (strategy, p̌, p̂), the zero-lower-bound transformation and the reference value iteration."""
+"""Storm synthesis (synthesis/storm.py): strategy, p̌, p̂, the zero-lower-bound transformation and the
+reference value iteration; the in-memory Storm builder fed in chunks (the same model as one call or the
+UMB import, whatever the chunking; the product merged in chunks); and [synthesis] no_guarantee_action
+(which action the strategy takes where no action guarantees anything)."""
 
 from __future__ import annotations
 
@@ -9,13 +12,25 @@ import warnings
 import numpy as np
 import pytest
 
+from dkl2prism.config import SynthesisConfig, load_task
 from dkl2prism.errors import ConfigError, ImdpError, ToolError
 from dkl2prism.imdp import IMDP, SINK_ACTION
 from dkl2prism.spec import build_product, ltlf_to_dfa
-from dkl2prism.spec.product import Product
-from dkl2prism.synthesis import check_imdp, evaluate_strategy, lump_zero_lower_bounds, synthesize
+
+# the index ranges of the product's merge, private to spec/product.py: counts the entries before merging
+from dkl2prism.spec.product import Product, _ranges
+from dkl2prism.synthesis import check_imdp, evaluate_strategy, lump_zero_lower_bounds, storm, synthesize
 from dkl2prism.synthesis.reference import reachability, resolve_rows
-from dkl2prism.synthesis.storm import build_storm_model, check_reachability, strategy_rows
+
+# the state ranges of the chunked build, private to synthesis/storm.py: their cover and budget are tested on purpose
+from dkl2prism.synthesis.storm import (
+    _state_chunks,
+    build_storm_model,
+    check_reachability,
+    lowest_rows_where_hopeless,
+    product_labels,
+    strategy_rows,
+)
 
 needs_mona = pytest.mark.skipif(shutil.which("mona") is None, reason="mona is not installed")
 
@@ -455,3 +470,231 @@ def test_monte_carlo_on_the_imdp_with_the_dfa_lies_within_the_bounds(seed):
         sigma = 0.5 / np.sqrt(n_runs)
         assert freq_lo >= lo - 4 * sigma - 1e-6, (cell, freq_lo, lo)
         assert freq_hi <= hi + 4 * sigma + 1e-6, (cell, freq_hi, hi)
+
+
+# ---------------------------------------------------------------------------------------------------
+# The in-memory Storm builder fed in chunks: the same model as one call or the UMB import
+# ---------------------------------------------------------------------------------------------------
+
+
+def random_csr(n_states: int, seed: int) -> tuple[np.ndarray, ...]:
+    """Random row-grouped CSR arrays: 1–3 rows per state, 1–6 ascending successors per row, [lo, lo + 0.5]."""
+    rng = np.random.default_rng(seed)
+    row_group = np.concatenate([[0], np.cumsum(rng.integers(1, 4, n_states))]).astype(np.int64)
+    counts = rng.integers(1, 7, int(row_group[-1]))
+    row_ptr = np.concatenate([[0], np.cumsum(counts)]).astype(np.int64)
+    col = np.concatenate([np.sort(rng.choice(n_states, c, replace=False)) for c in counts]).astype(np.int64)
+    lo = rng.random(col.size) * 0.1
+    return row_group, row_ptr, col, lo, lo + 0.5
+
+
+def model_rows(model) -> list:
+    m = model.transition_matrix
+    groups = [(m.get_row_group_start(s), m.get_row_group_end(s)) for s in range(model.nr_states)]
+    rows = [[(e.column, e.value.lower(), e.value.upper()) for e in m.get_row(r)] for r in range(m.nr_rows)]
+    return [groups, rows]
+
+
+def test_state_chunks_cover_all_states_within_the_budget():
+    row_group, row_ptr, *_ = random_csr(200, 0)
+    entries_of_state = np.diff(row_ptr[row_group])
+    for budget in (1, 5, 17, 100, 10**9):
+        chunks = _state_chunks(row_group, row_ptr, budget)
+        assert chunks[0][0] == 0 and chunks[-1][1] == 200
+        assert all(a[1] == b[0] for a, b in zip(chunks[:-1], chunks[1:]))
+        for s0, s1 in chunks:
+            assert s1 > s0
+            assert entries_of_state[s0:s1].sum() <= budget or s1 == s0 + 1
+    assert len(_state_chunks(row_group, row_ptr, 10**9)) == 1
+    assert _state_chunks(np.array([0]), np.array([0]), 5) == []
+
+
+@pytest.mark.parametrize("chunk", [1, 4, 13, 1 << 20])
+def test_chunked_memory_build_equals_the_umb_import(monkeypatch, chunk):
+    """Chunks smaller than one state's entries (1, 4), a few states (13) and everything at once."""
+    row_group, row_ptr, col, lo, hi = random_csr(60, 1)
+    labels = {"init": np.array([0, 3]), "accept": np.array([5]), "fail": np.array([6, 7])}
+    monkeypatch.setattr(storm, "BUILD_CHUNK_ENTRIES", chunk)
+    mem = build_storm_model(row_group, row_ptr, col, lo, hi, labels, "memory")
+    umb = build_storm_model(row_group, row_ptr, col, lo, hi, labels, "umb")
+    assert mem.nr_states == 60 and mem.nr_transitions == col.size
+    assert model_rows(mem) == model_rows(umb)
+    for name in ("accept", "fail"):
+        assert sorted(mem.labeling.get_states(name)) == sorted(labels[name].tolist())
+    assert sorted(mem.initial_states) == [0, 3]
+
+
+def _imdp_for_synthesis() -> IMDP:
+    rng = np.random.default_rng(4)
+    n_cells, n_actions, n_succ = 80, 3, 6
+    outside, truncated = n_cells, n_cells + 1
+    n_rows = n_cells * n_actions
+    succ = np.sort(rng.choice(n_cells, size=(n_rows, n_succ), replace=True), axis=1)
+    succ[:, -1] = outside
+    dup = np.zeros(succ.shape, dtype=bool)
+    dup[:, 1:] = succ[:, 1:] == succ[:, :-1]
+    p = rng.dirichlet(np.ones(n_succ), size=n_rows)
+    p[dup] = 0.0
+    p /= p.sum(axis=1, keepdims=True)
+    keep = ~dup
+    lo, hi = p * 0.7, np.minimum(1.0, p * 1.3 + 1e-3)
+    row_ptr = np.concatenate([[0], np.cumsum(keep.sum(axis=1))])
+    row_ptr = np.concatenate([row_ptr, row_ptr[-1] + np.array([1, 2])])
+    imdp = IMDP(
+        n_states=n_cells + 2, action_names=tuple(f"u{i}" for i in range(n_actions)),
+        row_group=np.concatenate([np.arange(0, n_rows + 1, n_actions), [n_rows + 1, n_rows + 2]]),
+        row_action=np.concatenate([np.tile(np.arange(n_actions), n_cells), [SINK_ACTION, SINK_ACTION]]),
+        row_ptr=row_ptr, col=np.concatenate([succ[keep], [outside, truncated]]),
+        lo=np.concatenate([lo[keep], [1.0, 1.0]]), hi=np.concatenate([hi[keep], [1.0, 1.0]]),
+        propositions=("a", "b"), labels=(np.arange(0, 80, 9), np.arange(4, 80, 13)), n_cells=n_cells,
+        special_states={"outside": outside, "truncated": truncated},
+    )
+    return imdp
+
+
+def _product_for_synthesis() -> object:
+    imdp = _imdp_for_synthesis()
+    return build_product(imdp, ltlf_to_dfa("G(!b) & F(a)", imdp.propositions))
+
+
+@needs_mona
+def test_synthesis_does_not_depend_on_the_chunking(monkeypatch):
+    product = _product_for_synthesis()
+    whole = synthesize(product)  # type: ignore[arg-type]
+    monkeypatch.setattr(storm, "BUILD_CHUNK_ENTRIES", 7)
+    chunked = synthesize(product)  # type: ignore[arg-type]
+    np.testing.assert_array_equal(whole.strategy, chunked.strategy)
+    np.testing.assert_array_equal(whole.p_lo, chunked.p_lo)
+    np.testing.assert_array_equal(whole.p_hi, chunked.p_hi)
+    labels = product_labels(product)  # type: ignore[arg-type]
+    assert set(labels) == {"accept", "fail", "init"}
+
+
+@needs_mona
+@pytest.mark.parametrize("chunk", [1, 5, 64])
+def test_product_merge_in_chunks_equals_one_chunk(monkeypatch, chunk):
+    """The product's rows sorted and merged a few entries at a time: identical arrays."""
+    from dkl2prism.spec import product as product_module
+
+    whole = _product_for_synthesis()
+    monkeypatch.setattr(product_module, "MERGE_CHUNK_ENTRIES", chunk)
+    chunked = _product_for_synthesis()
+    for name in ("row_group", "row_action", "row_ptr", "col", "lo", "hi", "pair_cell", "pair_dfa",
+                 "initial_state_of_cell"):
+        np.testing.assert_array_equal(getattr(whole, name), getattr(chunked, name), err_msg=name)
+    # the merged rows are a valid IMDP (strictly ascending columns, Σ lo ≤ 1 ≤ Σ hi) and some entries were merged
+    imdp = whole.as_imdp()
+    IMDP(**{f: getattr(imdp, f) for f in ("n_states", "action_names", "row_group", "row_action", "row_ptr", "col",
+                                         "lo", "hi", "propositions", "labels", "n_cells")})
+    source = _imdp_for_synthesis()
+    q = whole.pair_cell[4:]
+    unmerged = 4 + int(np.diff(source.row_ptr)[_ranges(source.row_group[q], np.diff(source.row_group)[q])].sum())
+    assert whole.n_transitions < unmerged
+
+
+# ---------------------------------------------------------------------------------------------------
+# [synthesis] no_guarantee_action: the action taken where no action guarantees anything
+# ---------------------------------------------------------------------------------------------------
+
+
+def hopeless_world():
+    """Actions sort as ("down", "up"): "down" has the lowest index. Cell 0: "down" reaches the goal (cell 2,
+    a) w.p. ≥ 0.3, else the obstacle (cell 1, b); "up" leaves X. Cell 3 has no guarantee: "up" reaches a
+    w.p. in [1e-12, 0.4], else b (p̌ = 1e-12, p̂ = 0.4); "down" stays or reaches b (p̌ = p̂ = 0). Cell 4:
+    "down" reaches a surely."""
+    outside = 5
+    rows = {
+        0: {"up": {outside: (1.0, 1.0)}, "down": {2: (0.3, 0.9), 1: (0.1, 0.7)}},
+        3: {"up": {1: (0.6, 1.0), 2: (1e-12, 0.4)}, "down": {1: (0.6, 1.0), 3: (1e-3, 0.4)}},
+        4: {"up": {outside: (1.0, 1.0)}, "down": {2: (1.0, 1.0)}},
+    }
+    return imdp_from_rows(rows, 5, {"a": [2], "b": [1], "c": [3]}, {"outside": outside, "truncated": 6})
+
+
+@needs_mona
+@pytest.mark.parametrize("engine", ["certified", "storm"])
+def test_lowest_index_only_where_hopeless_by_hand(engine):
+    product = build_product(hopeless_world(), ltlf_to_dfa("G(!b) & F(a)", ("a", "b", "c")))
+    storm = synthesize(product, precision=1e-9, engine=engine)
+    lowest = synthesize(product, precision=1e-9, no_guarantee_action="lowest", engine=engine)
+    cell = product.initial_state_of_cell
+    down = product.action_names.index("down")
+    # cells 0 and 4 have a guarantee (0.3 and 1): both rules keep the action that gives it
+    for c, expect in ((0, 0.3), (4, 1.0)):
+        assert storm.strategy[cell[c]] == lowest.strategy[cell[c]] == down
+        assert storm.p_lo[cell[c]] == pytest.approx(expect, abs=1e-8)
+        assert lowest.p_lo[cell[c]] == pytest.approx(expect, abs=1e-8)
+    # cell 3: no action guarantees more than 1e-12; "lowest" takes "down": p̌ = p̂ = 0 by hand
+    c3 = cell[3]
+    assert lowest.strategy[c3] == down
+    assert lowest.p_lo[c3] == pytest.approx(0.0, abs=1e-9)
+    assert lowest.p_hi[c3] == pytest.approx(0.0, abs=1e-8)
+    assert storm.p_lo[c3] == pytest.approx(0.0, abs=1e-9)
+    if storm.strategy[c3] != down:  # Storm's pick among the tied actions: "up" has p̂ = 0.4
+        assert storm.p_hi[c3] == pytest.approx(0.4, abs=1e-7)
+    ref_lo, _ref_hi, ref_no_fail = _reference_bounds(product, lowest.strategy)
+    np.testing.assert_allclose(lowest.p_lo, ref_lo, atol=1e-7)
+    np.testing.assert_allclose(lowest.p_hi, ref_no_fail, atol=1e-7)
+
+
+def test_rows_changed_only_at_flagged_states():
+    imdp = random_imdp(40, 4, 5, seed=3)
+    product = build_product(imdp, ltlf_to_dfa("G(!b) & F(a)", imdp.propositions)) if shutil.which("mona") else None
+    if product is None:
+        pytest.skip("mona is not installed")
+    rng = np.random.default_rng(0)
+    rows = np.array([rng.integers(product.row_group[s], product.row_group[s + 1]) for s in range(product.n_states)])
+    flags = rng.random(product.n_states) < 0.5
+    new = lowest_rows_where_hopeless(product, rows, flags)
+    np.testing.assert_array_equal(new[~flags], rows[~flags])
+    for s in np.flatnonzero(flags):
+        group = np.arange(product.row_group[s], product.row_group[s + 1])
+        assert new[s] == group[np.argmin(product.row_action[group])]
+    with pytest.raises(Exception, match="one row and one flag"):
+        lowest_rows_where_hopeless(product, rows[:-1], flags)
+
+
+@needs_mona
+@pytest.mark.parametrize("seed,engine", [(0, "certified"), (1, "certified"), (2, "storm")])
+def test_lowest_rule_keeps_p_lo_and_its_bounds_are_sound(seed, engine):
+    """p̌ of the new strategy is within the precision of the kept strategy's everywhere (the proof in
+    lowest_rows_where_hopeless), and its p̌/p̂ bracket the reference values of that strategy."""
+    imdp = random_imdp(200, 4, 6, seed, width=0.9)
+    product = build_product(imdp, ltlf_to_dfa("G(!b) & F(a) & F(c)", imdp.propositions))
+    storm = synthesize(product, precision=1e-9, engine=engine)
+    lowest = synthesize(product, precision=1e-9, no_guarantee_action="lowest", engine=engine)
+    opt = reachability(product, [product.accept]).values
+    assert np.all(lowest.p_lo >= storm.p_lo - 2e-8)
+    hopeless = opt <= 1e-9
+    assert hopeless.sum() > 0
+    ref_lo, _ref_hi, ref_no_fail = _reference_bounds(product, lowest.strategy)
+    assert np.all(lowest.p_lo <= ref_lo + 1e-9)
+    assert np.all(lowest.p_hi >= ref_no_fail - 1e-9)
+
+
+def test_config_engine_keys(tmp_path):
+    assert SynthesisConfig().engine == "certified" and SynthesisConfig().storm_precision == 1e-3
+    base = 'name = "t"\nsystem = "sys2d"\nformula = "F(a)"\n[regions]\na = [[[-0.5, 0.5], [-0.5, 0.5]]]\n'
+    spec = tmp_path / "t.toml"
+    spec.write_text(base + '[synthesis]\nengine = "storm"\nstorm_precision = 1e-4\n')
+    task = load_task(spec)
+    assert task.synthesis.engine == "storm" and task.synthesis.storm_precision == 1e-4
+    for bad, match in (('engine = "vi"', "synthesis.engine must be one of 'certified', 'storm'"),
+                       ("storm_precision = 0", "synthesis.storm_precision must be in"),
+                       ("storm_precision = 1.5", "synthesis.storm_precision must be in")):
+        spec.write_text(base + f"[synthesis]\n{bad}\n")
+        with pytest.raises(ConfigError, match=match):
+            load_task(spec)
+    with pytest.raises(ConfigError, match="engine"):
+        synthesize(None, engine="vi")  # type: ignore[arg-type]
+
+
+def test_config_rejects_an_unknown_rule(tmp_path):
+    assert SynthesisConfig().no_guarantee_action == "storm"
+    spec = tmp_path / "t.toml"
+    spec.write_text('name = "t"\nsystem = "sys2d"\nformula = "F(a)"\n[regions]\na = [[[-0.5, 0.5], [-0.5, 0.5]]]\n'
+                    '[synthesis]\nno_guarantee_action = "random"\n')
+    with pytest.raises(ConfigError, match="no_guarantee_action must be one of 'storm', 'lowest'"):
+        load_task(spec)
+    with pytest.raises(ConfigError, match="no_guarantee_action"):
+        synthesize(None, no_guarantee_action="random")  # type: ignore[arg-type]
