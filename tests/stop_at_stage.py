@@ -1,7 +1,9 @@
 """Run the dkl2prism command line, held at the start of one stage, so that a test can signal it there
 (tests/test_resume.py).
 
-    python tests/stop_at_stage.py <stage> <marker-file> <seconds> -- <dkl2prism arguments>
+    python -m tests.stop_at_stage <stage> <marker-file> <seconds> -- <dkl2prism arguments>
+
+(from the repository root, so that the package it runs is the checkout's, as ``python -m dkl2prism`` finds it).
 
 When stage ``<stage>`` starts (computed, not read from the cache), the process writes its PID to
 ``<marker-file>`` and sleeps for ``<seconds>`` inside the stage; everything else is ``python -m dkl2prism``
@@ -17,11 +19,8 @@ from collections.abc import Iterator
 from contextlib import contextmanager
 from pathlib import Path
 
-# the package next to this file (as `python -m dkl2prism` run from the repository root finds it)
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-
-from dkl2prism import cli  # noqa: E402
-from dkl2prism.report import Reporter  # noqa: E402
+from dkl2prism import cli
+from dkl2prism.report import Reporter
 
 
 def hold_at(stage: str, marker: Path, seconds: float) -> None:

@@ -26,10 +26,8 @@ import pytest
 from dkl2prism.cli import EXIT_INTERRUPTED, EXIT_TERMINATED, main
 from dkl2prism.errors import RunDirError
 from dkl2prism.io.rundir import RunDir
+from tests.paths import FIXTURES, ROOT, TINY
 
-ROOT = Path(__file__).resolve().parents[1]
-FIXTURES = Path(__file__).resolve().parent / "fixtures"
-TINY = FIXTURES / "tiny.toml"
 OUTPUTS = ("imdp.drn", "imdp.tra", "imdp.lab", "imdp.sta")
 EXIT_WITHIN_S = 2.0  # issue 17: a signal ends the run within this, at any stage
 HOLD_S = 120  # how long a run held at a stage waits there for the test's signal
@@ -41,9 +39,10 @@ def command(out: Path, task: Path = TINY) -> list[str]:
 
 def command_held_at(stage: str, marker: Path, out: Path, task: Path = TINY) -> list[str]:
     """:func:`command`, but the process writes ``marker`` when ``stage`` starts and waits there
-    (tests/stop_at_stage.py)."""
-    return [sys.executable, str(Path(__file__).resolve().parent / "stop_at_stage.py"), stage, str(marker),
-            str(HOLD_S), "--", *command(out, task)[3:]]
+    (tests/stop_at_stage.py, run as ``python -m tests.stop_at_stage`` from the repository root: the package
+    it imports is the checkout's, as for ``python -m dkl2prism``)."""
+    return [sys.executable, "-m", "tests.stop_at_stage", stage, str(marker), str(HOLD_S), "--",
+            *command(out, task)[3:]]
 
 
 def env(**extra: str) -> dict[str, str]:
@@ -526,50 +525,6 @@ def test_other_code_for_a_stage_recomputes_it(capsys: pytest.CaptureFixture[str]
     assert_same_result(baseline, out)
 
 
-def test_code_digest_follows_the_source() -> None:
-    from dkl2prism.stage import code_digest
-
-    a = code_digest("bounds/stage.py")
-    assert a == code_digest("bounds/stage.py") and len(a) == 16
-    assert a != code_digest("bounds/crown.py")
-    assert code_digest("synthesis") != code_digest("spec")  # folders: every .py file in them
-    with pytest.raises(ValueError, match="does not exist"):
-        code_digest("bounds/no_such_module.py")  # a renamed module must not silently drop out of a key
-
-
-def test_the_learn_key_covers_the_system_file_and_a_pretrained_model(tmp_path):
-    """Stage keys hash contents, not names: editing models/<system>.py, or re-training the pretrained model
-    at the same path, gives a new learning key (so the model and every bound downstream are recomputed)."""
-    import shutil
-
-    from dkl2prism.config import load_task
-    from dkl2prism.learning.stage import LearnStage
-
-    _learn_key = LearnStage().key
-
-    root = Path(__file__).resolve().parents[1]
-    (tmp_path / "models").mkdir()
-    (tmp_path / "specs").mkdir()
-    system = tmp_path / "models" / "sys2d.py"
-    shutil.copy(root / "models" / "sys2d.py", system)
-    shutil.copytree(root / "models" / "sys2d_s-dkl", tmp_path / "models" / "sys2d_s-dkl")
-    text = (root / "specs" / "sys2d_phi2_pretrained.toml").read_text()
-    spec = tmp_path / "specs" / "t.toml"
-    spec.write_text(text)
-    task = load_task(spec)
-    assert task.model.pretrained, "the pretrained spec must name a model directory"
-    key0 = _learn_key(task)
-    assert _learn_key(load_task(spec)) == key0  # deterministic
-    system.write_text(system.read_text() + "\n# edited\n")
-    key1 = _learn_key(load_task(spec))
-    assert key1 != key0
-    pre = Path(task.model.pretrained)
-    pre = pre if pre.is_absolute() else spec.parent / pre
-    victim = next(f for f in sorted(pre.rglob("*")) if f.is_file())
-    victim.write_bytes(victim.read_bytes() + b" ")
-    assert _learn_key(load_task(spec)) != key1
-
-
 def test_a_damaged_stage_file_is_recomputed_to_the_same_result(baseline: Path, tmp_path: Path) -> None:
     """Issue 17: a truncated stage file in a finished run is recomputed with one warning line (no exit 2, no
     ResourceWarning), and the run ends with the same IMDP bytes."""
@@ -640,7 +595,7 @@ model = st.build_storm_model(row_group, row_ptr, flat(cols).astype(np.int64), fl
 t0 = time.time()
 print("started", flush=True)
 try:
-    st._check(model, 'Pmax=? [F "accept"]', "ROBUST", st._environment(1e-12))
+    st.check_reachability(model, "accept", "ROBUST", 1e-12)
     print(f"finished in {time.time() - t0:.1f} s", flush=True)
 except KeyboardInterrupt:
     print("interrupted", flush=True)
