@@ -15,15 +15,13 @@ import dataclasses
 import json
 import os
 import platform
-import sys
 import time
 from pathlib import Path
 
-ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT))
+from dkl2prism.config import MODEL_KINDS, load_task
+from dkl2prism.learning import format_accuracy_table, run_accuracy
 
-from dkl2prism.config import MODEL_KINDS, load_task  # noqa: E402
-from dkl2prism.learning import format_accuracy_table, run_accuracy  # noqa: E402
+ROOT = Path(__file__).resolve().parents[1]
 
 SPECS = {"sys2d": "sys2d_phi2.toml", "dubins": "dubins_phi1.toml", "sys5d": "sys5d_phi1.toml"}
 

@@ -13,19 +13,15 @@ from __future__ import annotations
 import argparse
 import itertools
 import resource
-import sys
 import time
 import tracemalloc
-from pathlib import Path
 
 import numpy as np
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-
-from dkl2prism.abstraction import build_abstraction  # noqa: E402
-from dkl2prism.bounds import PosteriorBounds  # noqa: E402
-from dkl2prism.config import load_task  # noqa: E402
-from dkl2prism.partition import grid_partition  # noqa: E402
+from dkl2prism.abstraction import build_abstraction
+from dkl2prism.bounds import PosteriorBounds
+from dkl2prism.config import load_task
+from dkl2prism.partition import grid_partition
 
 
 def corner_boxes(task_path: str, widen: float, var_lo: float, var_hi: float):  # type: ignore[no-untyped-def]

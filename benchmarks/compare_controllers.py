@@ -12,14 +12,11 @@ from __future__ import annotations
 
 import argparse
 import sys
-from pathlib import Path
 
 import numpy as np
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-
-from dkl2prism.runner import load_run  # noqa: E402
-from dkl2prism.validate import simulate_controller  # noqa: E402
+from dkl2prism.runner import load_run
+from dkl2prism.validate import simulate_controller
 
 
 def main() -> None:

@@ -5,34 +5,45 @@ checked byte-identical.
     .venv/bin/python benchmarks/export_speed.py [DRN ...] [--json FILE] [--repeat N]
 
 Default input: runs/dubins/imdp.drn (make it with the commands in BENCHMARKS.md). Per IMDP: seconds of
-the old writer (tests/test_textformat.py's reference, the code of write_drn/_write_tra before issue 13),
-of the new writer called separately (write_drn, then _write_tra) and in one pass (write_drn with
-tra_path, as dkl2prism/runner.py does: each bound formatted once), with transitions per second; the best
-of --repeat runs of each. Written to benchmarks/results/export_speed.json.
+the old writer (tests/imdp/percent_writer.py, the oracle of tests/imdp/test_textformat.py: the code of
+write_drn/write_tra before issue 13), of the new writer called separately (write_drn, then write_tra) and
+in one pass (write_drn with tra_path, as dkl2prism/runner.py does: each bound formatted once), with
+transitions per second; the best of --repeat runs of each. Written to benchmarks/results/export_speed.json.
 """
 
 from __future__ import annotations
 
 import argparse
 import hashlib
+import importlib.util
 import json
 import os
 import platform
-import sys
 import tempfile
 import time
 from pathlib import Path
 from typing import Any
 
+from dkl2prism.imdp.drn import read_drn, write_drn
+from dkl2prism.imdp.model import IMDP
+from dkl2prism.imdp.prism import write_tra
+from dkl2prism.io.atomic import atomic_path
+
 ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT / "tests"))
 
-from test_textformat import reference_drn_chunks, reference_tra_chunks  # noqa: E402
 
-from dkl2prism.imdp.drn import read_drn, write_drn  # noqa: E402
-from dkl2prism.imdp.model import IMDP  # noqa: E402
-from dkl2prism.imdp.prism import _write_tra  # noqa: E402
-from dkl2prism.io.atomic import atomic_path  # noqa: E402
+def _load_percent_writer() -> Any:
+    """tests/imdp/percent_writer.py (the former writer, the tests' oracle), loaded from its path."""
+    path = ROOT / "tests" / "imdp" / "percent_writer.py"
+    spec = importlib.util.spec_from_file_location("percent_writer", path)
+    assert spec is not None and spec.loader is not None, path
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+_PERCENT = _load_percent_writer()
+reference_drn_chunks, reference_tra_chunks = _PERCENT.reference_drn_chunks, _PERCENT.reference_tra_chunks
 
 
 def _digest(path: Path) -> str:
@@ -55,7 +66,7 @@ def _old(imdp: IMDP, drn: Path, tra: Path) -> None:
 
 def _new_separate(imdp: IMDP, drn: Path, tra: Path) -> None:
     write_drn(imdp, drn)
-    _write_tra(imdp, tra)
+    write_tra(imdp, tra)
 
 
 def _new_one_pass(imdp: IMDP, drn: Path, tra: Path) -> None:

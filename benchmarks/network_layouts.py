@@ -15,19 +15,16 @@ from __future__ import annotations
 import argparse
 import sys
 import time
-from pathlib import Path
 
 import numpy as np
 import torch
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-
-from dkl2prism.bounds.crown import relax_network_split  # noqa: E402
-from dkl2prism.config import load_task  # noqa: E402
-from dkl2prism.data import split_for_task  # noqa: E402
-from dkl2prism.learning.networks import train_networks, train_networks_per_output  # noqa: E402
-from dkl2prism.learning.stage import load_data  # noqa: E402
-from dkl2prism.partition import grid_partition  # noqa: E402
+from dkl2prism.bounds.crown import relax_network_split
+from dkl2prism.config import load_task
+from dkl2prism.data import split_for_task
+from dkl2prism.learning.networks import train_networks, train_networks_per_output
+from dkl2prism.learning.stage import load_data
+from dkl2prism.partition import grid_partition
 
 
 def main() -> None:

@@ -16,14 +16,13 @@ import time
 from dataclasses import replace
 from pathlib import Path
 
-ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT))
+from dkl2prism.config import load_task
+from dkl2prism.errors import Dkl2PrismError
+from dkl2prism.report import Reporter
+from dkl2prism.runner import run_task
+from dkl2prism.summary import summary_table
 
-from dkl2prism.config import load_task  # noqa: E402
-from dkl2prism.errors import Dkl2PrismError  # noqa: E402
-from dkl2prism.report import Reporter  # noqa: E402
-from dkl2prism.runner import run_task  # noqa: E402
-from dkl2prism.summary import summary_table  # noqa: E402
+ROOT = Path(__file__).resolve().parents[1]
 
 EXPERIMENTS = {
     # name: (spec, model kind, refinements, refine count[, synthesis.no_guarantee_action])

@@ -19,17 +19,15 @@ from pathlib import Path
 import numpy as np
 import torch
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-
-from dkl2prism.abstraction.stage import abstract  # noqa: E402
-from dkl2prism.bounds.crown import LinearRelaxation  # noqa: E402
-from dkl2prism.bounds.stage import posterior_on_boxes  # noqa: E402
-from dkl2prism.config import load_task  # noqa: E402
-from dkl2prism.learning import load_model  # noqa: E402
-from dkl2prism.partition import grid_partition  # noqa: E402
-from dkl2prism.report import Reporter  # noqa: E402
-from dkl2prism.summary import classify  # noqa: E402
-from dkl2prism.synthesis.stage import make_dfa, strategy_tables, synthesize_round  # noqa: E402
+from dkl2prism.abstraction.stage import abstract
+from dkl2prism.bounds.crown import LinearRelaxation
+from dkl2prism.bounds.stage import posterior_on_boxes
+from dkl2prism.config import load_task
+from dkl2prism.learning import load_model
+from dkl2prism.partition import grid_partition
+from dkl2prism.report import Reporter
+from dkl2prism.summary import classify
+from dkl2prism.synthesis.stage import make_dfa, strategy_tables, synthesize_round
 
 
 def sampled_boxes(net: torch.nn.Module, lo: np.ndarray, hi: np.ndarray, points: int, seed: int

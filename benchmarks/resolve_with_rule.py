@@ -12,19 +12,16 @@ from __future__ import annotations
 
 import argparse
 import json
-import sys
 import time
 from pathlib import Path
 
 import numpy as np
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-
-from dkl2prism.config import load_task  # noqa: E402
-from dkl2prism.imdp import IMDP  # noqa: E402
-from dkl2prism.spec import build_product  # noqa: E402
-from dkl2prism.synthesis import synthesize  # noqa: E402
-from dkl2prism.synthesis.stage import make_dfa  # noqa: E402
+from dkl2prism.config import load_task
+from dkl2prism.imdp import IMDP
+from dkl2prism.spec import build_product
+from dkl2prism.synthesis import synthesize
+from dkl2prism.synthesis.stage import make_dfa
 
 
 def main() -> None:
