@@ -1,4 +1,4 @@
-"""Another process holding a run directory's lock, for the tests of the lock (tests/test_rundir.py,
+"""Another process holding a run directory's lock, for the tests of the lock (tests/io/test_rundir.py,
 tests/test_cli.py)."""
 
 from __future__ import annotations
