@@ -480,6 +480,36 @@ def test_changing_noise_variance_retrains(capsys: pytest.CaptureFixture[str], tm
     assert "[learn] training gp" in log and "learning: cached" not in log
 
 
+def test_editing_the_system_file_retrains(capsys: pytest.CaptureFixture[str], tmp_path: Path,
+                                         monkeypatch: pytest.MonkeyPatch) -> None:
+    """The learning key hashes the system file's contents, not its name: a run over an edited
+    models/sys2d.py trains again (and so recomputes every bound after it), an unchanged one reuses it."""
+    from dkl2prism.synthesis import stage as synthesis_stage
+
+    def ctrl_c(*args: Any, **kwargs: Any) -> Any:
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(synthesis_stage, "synthesize_round", ctrl_c)
+    (tmp_path / "models").mkdir()
+    (tmp_path / "specs").mkdir()
+    system = tmp_path / "models" / "sys2d.py"  # what `system = "sys2d"` in specs/t.toml resolves to
+    shutil.copy(ROOT / "models" / "sys2d.py", system)
+    task = tmp_path / "specs" / "t.toml"
+    shutil.copy(TINY, task)
+    out = tmp_path / "run"
+    logs = []
+    for edit in (False, False, True):
+        if edit:
+            system.write_text(system.read_text() + "\n# edited: the dynamics may have changed\n")
+        assert main(["run", str(task), "--out", str(out), "--no-plots"]) == EXIT_INTERRUPTED
+        logs.append(capsys.readouterr()[1])
+    assert "[learn] training gp" in logs[0]
+    assert "[learn] learning: cached" in logs[1]
+    assert "[posterior_bounds] posterior mean/variance bounds: cached" in logs[1]
+    assert "[learn] training gp" in logs[2] and "learning: cached" not in logs[2]
+    assert (out / "sys2d.py").read_text() == system.read_text()  # the run keeps the system it was made with
+
+
 def test_switching_back_to_earlier_model_settings_loads_the_right_model(
     capsys: pytest.CaptureFixture[str], baseline: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:

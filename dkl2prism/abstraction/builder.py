@@ -33,7 +33,7 @@ preservation), and a true lower bound can be below the smallest normal double TI
 standard deviations from the mean box's far end). Storing TINY there is *unsound* for unbounded
 reachability in exact arithmetic: where every exit of a cell is below TINY, the forced TINY fixes the
 ratio between the exits, and that ratio is the value (X = [0, 1], a = [.5, 1], mean box [0.2, 0.471],
-noise 2.5e-5: the stored row gave P(F a) = 1/3 exactly, the model ≈ 1e-434; tests/test_export_exact.py).
+noise 2.5e-5: the stored row gave P(F a) = 1/3 exactly, the model ≈ 1e-434; tests/abstraction/test_exact.py).
 So a successor whose certified lower bound is below TINY — a cell, or ``outside`` — is *moved into the
 lump*: its entry is left out of the row and its upper bound is added to the lump's. That is the
 truncation argument above verbatim: every distribution of the row maps to one of the new row that moves

@@ -31,7 +31,7 @@ What a file written by :func:`write_drn` contains (the README can copy this):
 
 Speed: the text is produced by vectorised numpy code, byte-identical to ``'%.17g'``/``'%d'``
 (dkl2prism/imdp/textformat.py; no Python statement per transition; figures in
-benchmarks/results/export_speed.json) and read back by vectorised byte scans (tests/test_imdp_io.py).
+benchmarks/results/export_speed.json) and read back by vectorised byte scans (tests/imdp/test_drn.py).
 """
 
 from __future__ import annotations

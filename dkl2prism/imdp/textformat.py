@@ -35,7 +35,7 @@ float is laid out in 32 bytes ('-', '0.000', the first digit, '.', 16 digits, 'e
 its text does not use are set to NUL by one AND with a mask picked by the text's shape
 (:func:`_shapes`). Numbers ≥ 10 with a fractional part (the point after a later digit) and inf/nan
 are written by ``'%'`` (none occur among probabilities). Correctness is checked against ``'%.17g' % x``
-on millions of values (tests/test_textformat.py).
+on millions of values (tests/imdp/test_textformat.py).
 
 **Lines** (:class:`Lines`). A line is a sequence of fixed-width fields, NUL where a line has no
 character (digits right-aligned, texts left-aligned); a block of lines is one (n, W) uint8 matrix and
