@@ -535,3 +535,14 @@ def test_the_readme_api_loop_runs_and_run_task_takes_a_str(tiny_run: Path, task:
                     task.system.state_space.upper)
         steps += 1
     assert steps > 0
+
+
+def test_the_manifest_lists_every_rounds_stage_results(refined: Refined) -> None:
+    """A refined run uses each stage once per round: manifest.json lists the cached results of both rounds
+    (the plain GP has no relaxation stage), and every file it names exists."""
+    manifest = json.loads((refined.out / "manifest.json").read_text())
+    names = [s["name"] for s in manifest["stages"]]
+    for stage in ("posterior_bounds", "transitions", "synthesis"):
+        assert names.count(stage) == 2, names
+    assert names.count("learn") == 1 and "relaxation" not in names
+    assert all((refined.out / f).is_file() for s in manifest["stages"] for f in s["files"])

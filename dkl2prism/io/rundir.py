@@ -211,12 +211,13 @@ class RunDir:
         self.path = path
         self.manifest = manifest  # None while the run is incomplete
         self.meta = meta
-        self._stages: dict[str, dict[str, Any]] = {}
+        # every stage result the run used, by (name, key): a refined run uses each stage once per round
+        self._stages: dict[tuple[str, str], dict[str, Any]] = {}
         self._files: dict[str, None] = {}
         self._loaded: dict[tuple[str, str], tuple[dict[str, np.ndarray], dict[str, Any]]] = {}
         if manifest is not None:
             for entry in manifest.get("stages", []):
-                self._stages[entry["name"]] = dict(entry)
+                self._stages[(entry["name"], entry["key"])] = dict(entry)
             self._files.update((f, None) for f in manifest.get("files", []))
 
     # -- construction ---------------------------------------------------------------------------
@@ -350,7 +351,7 @@ class RunDir:
             js.unlink(missing_ok=True)
             return False
         # the run uses this cached result: the manifest lists it
-        self._stages[name] = {"name": name, "key": key, "files": [self._rel(npz), self._rel(js)]}
+        self._stages[(name, key)] = {"name": name, "key": key, "files": [self._rel(npz), self._rel(js)]}
         return True
 
     def _rel(self, path: Path) -> str:
@@ -372,7 +373,7 @@ class RunDir:
         record = {"name": name, "key": key, "files": [self._rel(npz), self._rel(js)],
                   "arrays": sorted(arrays), "sha256": digest, "saved": _now()}
         write_json(js, {"stage": record, "meta": dict(meta)})
-        self._stages[name] = {k: record[k] for k in ("name", "key", "files")}
+        self._stages[(name, key)] = {k: record[k] for k in ("name", "key", "files")}
 
     def load_stage(self, name: str, key: str) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
         """The arrays and metadata saved by :meth:`save_stage` under ``key`` (RunDirError naming the file if
@@ -383,7 +384,7 @@ class RunDir:
             if not (npz.is_file() and js.is_file()):
                 raise RunDirError(f"stage {name!r} with key {key[:12]}… is not cached in {self.path}")
             loaded = self._read_stage(name, key)
-        self._stages[name] = {"name": name, "key": key, "files": [self._rel(npz), self._rel(js)]}
+        self._stages[(name, key)] = {"name": name, "key": key, "files": [self._rel(npz), self._rel(js)]}
         return loaded
 
     def _read_stage(self, name: str, key: str) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
