@@ -9,35 +9,10 @@ import numpy as np
 import pytest
 
 from dkl2prism.errors import SpecError
-from dkl2prism.imdp import IMDP, SINK_ACTION
 from dkl2prism.spec import DFA, build_product, ltlf_to_dfa, state_letters
+from tests.hand_built import imdp_from_rows
 
 needs_mona = pytest.mark.skipif(shutil.which("mona") is None, reason="mona is not installed")
-
-
-def imdp_from_rows(rows, n_cells, props, special=None):
-    """Build an IMDP from {state: {action: {succ: (lo, hi)}}}; states without rows are absorbing."""
-    special = special or {}
-    n_states = n_cells + len(special)
-    actions = sorted({a for acts in rows.values() for a in acts})
-    row_group, row_action, row_ptr, col, lo, hi = [0], [], [0], [], [], []
-    for s in range(n_states):
-        acts = rows.get(s, {SINK_ACTION: {s: (1.0, 1.0)}})
-        for a, succ in sorted(acts.items(), key=lambda kv: kv[0] if isinstance(kv[0], int) else actions.index(kv[0])):
-            row_action.append(a if a == SINK_ACTION else actions.index(a))
-            for t in sorted(succ):
-                col.append(t)
-                lo.append(succ[t][0])
-                hi.append(succ[t][1])
-            row_ptr.append(len(col))
-        row_group.append(len(row_action))
-    names = sorted(props)
-    return IMDP(
-        n_states=n_states, action_names=tuple(actions), row_group=np.array(row_group), row_action=np.array(row_action),
-        row_ptr=np.array(row_ptr), col=np.array(col), lo=np.array(lo), hi=np.array(hi),
-        propositions=tuple(names), labels=tuple(np.array(sorted(props[p]), dtype=np.int64) for p in names),
-        n_cells=n_cells, special_states=special,
-    )
 
 
 # -- product --------------------------------------------------------------------------------------------

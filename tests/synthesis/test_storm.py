@@ -31,34 +31,9 @@ from dkl2prism.synthesis.storm import (
     product_labels,
     strategy_rows,
 )
+from tests.hand_built import imdp_from_rows
 
 needs_mona = pytest.mark.skipif(shutil.which("mona") is None, reason="mona is not installed")
-
-
-def imdp_from_rows(rows, n_cells, props, special=None):
-    """IMDP from {state: {action: {succ: (lo, hi)}}}; states without rows are absorbing."""
-    special = special or {}
-    n_states = n_cells + len(special)
-    actions = sorted({a for acts in rows.values() for a in acts})
-    row_group, row_action, row_ptr, col, lo, hi = [0], [], [0], [], [], []
-    for s in range(n_states):
-        acts = rows.get(s)
-        items = sorted(acts.items(), key=lambda kv: actions.index(kv[0])) if acts else [(None, {s: (1.0, 1.0)})]
-        for a, succ in items:
-            row_action.append(SINK_ACTION if a is None else actions.index(a))
-            for t in sorted(succ):
-                col.append(t)
-                lo.append(succ[t][0])
-                hi.append(succ[t][1])
-            row_ptr.append(len(col))
-        row_group.append(len(row_action))
-    names = sorted(props)
-    return IMDP(
-        n_states=n_states, action_names=tuple(actions), row_group=np.array(row_group), row_action=np.array(row_action),
-        row_ptr=np.array(row_ptr), col=np.array(col), lo=np.array(lo), hi=np.array(hi),
-        propositions=tuple(names), labels=tuple(np.array(sorted(props[p]), dtype=np.int64) for p in names),
-        n_cells=n_cells, special_states=special,
-    )
 
 
 def random_imdp(n_cells, n_actions, n_succ, seed, zero_frac=0.0, width=0.5, props=("a", "b", "c")):
