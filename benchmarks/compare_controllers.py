@@ -27,7 +27,7 @@ def main() -> None:
     ap.add_argument("--seed", type=int, default=1)
     args = ap.parse_args()
     runs = [load_run(d) for d in args.runs]
-    task = runs[0].task()
+    task = runs[0].task
     if not task.system.has_simulator:
         sys.exit("the comparison needs a benchmark system with a simulator")
     X = runs[0].tables.partition.state_space

@@ -153,7 +153,7 @@ class SynthesisConfig:
 class RefineConfig:
     rounds: int = 0
     count: int = 200  # cells split per round
-    # Bound both halves of every undecided cell and take one Bellman step before choosing (refine.py):
+    # Bound both halves of every undecided cell and take one Bellman step before choosing (refinement/lookahead.py):
     # on Dubins S-DKL about 0.7 points less Q^? after two rounds, for 20-50 s more per round.
     look_ahead: bool = False
 

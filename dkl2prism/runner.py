@@ -24,7 +24,7 @@ from typing import Any
 import numpy as np
 
 from dkl2prism.config import Task, load_task
-from dkl2prism.errors import ConfigError, DataError
+from dkl2prism.errors import DataError
 from dkl2prism.report import Reporter
 from dkl2prism.strategy import Controller, StrategyTables
 
@@ -101,10 +101,8 @@ def _run_in(task: Task, out: Path, rep: Reporter, plots: bool) -> Run:
 
     t_start = time.perf_counter()
     keep_freed_memory_for_reuse()  # every stage allocates and frees large temporaries in loops (tuning.py)
-    if task.data.file is None and not task.system.has_simulator:
-        raise ConfigError(f"task '{task.name}' has neither a simulator nor a data file")
     dfa = make_dfa(task)  # cheap, and fails early on a bad formula
-    rd = RunDir.create(out, Path(task.source).read_text() if task.source else task.to_toml(), {"task": task.name})
+    rd = RunDir.create(out, _task_text(task), {"task": task.name})
     rd.record_environment()
     if task.system.source:  # keep the system definition with the run, so that it can be validated later
         atomic_write_text(out / Path(task.system.source).name, Path(task.system.source).read_text())
@@ -113,7 +111,7 @@ def _run_in(task: Task, out: Path, rep: Reporter, plots: bool) -> Run:
     ctx = StageContext(rd, rep)
     learn = LearnStage()
     learn_key = learn.key(task)
-    model = run_stage(learn, task, ctx)
+    model = run_stage(learn, task, ctx, learn_key)
     learn_s = ctx.seconds.get("learn", 0.0)
     _calibration_warning(task, model, rep)
 
@@ -180,3 +178,15 @@ def _calibration_warning(task: Task, model: Any, rep: Reporter) -> None:
                  f"{task.model.coverage_required}. Its guarantees rest on over-confident uncertainty.")
         rep.warn(str(getattr(model, "calibration_summary", lambda: "")()).removeprefix("WARNING: "))
         rep.warn("!" * 78)
+
+
+def _task_text(task: Task) -> str:
+    """The run's task.toml: the task file as given when the task is the file's, else (a task built in Python,
+    or a file's with CLI overrides such as --refine-rounds) ``task.to_toml()``, so that the run's task.toml
+    is always the task that was run."""
+    if task.source:
+        text = Path(task.source).read_text()
+        if load_task(task.source) == task:
+            return text
+    return task.to_toml()
+

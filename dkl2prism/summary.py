@@ -147,7 +147,7 @@ STAGE_TIMINGS = ("relaxation", "posterior_bounds", "transitions", "product", "sy
 
 
 def summary_table(summary: dict[str, Any]) -> str:
-    """The table the CLI prints at the end of a run (and ``dkl2prism show``): one line per round."""
+    """The table the CLI prints at the end of a run: one line per round."""
     rounds = summary["rounds"]
     head = (f"{'round':<14}{'cells':>8}{'states':>8}{'product':>9}{'Q^yes %':>9}{'Q^no %':>9}{'Q^? %':>9}"
             f"{'(p̌≈0)':>8}{'gap max':>10}{'time s':>9}")

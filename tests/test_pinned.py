@@ -38,7 +38,7 @@ def _tables_digest(tables: StrategyTables) -> str:
 def test_pinned_task_gives_the_same_files_and_figures(tmp_path: Path) -> None:
     out = tmp_path / "run"
     run = dkl2prism.run_task(load_task(PINNED), out, Reporter(quiet=True), plots=False)
-    rounds = run.summary.get("rounds") or [run.summary, *run.summary["refinements"]]
+    rounds = run.summary["rounds"]
     assert [(r["q_yes"], r["q_no"]) for r in rounds] == Q_VALUES
     assert hashlib.sha256((out / "imdp.drn").read_bytes()).hexdigest() == DRN_SHA256
     assert _tables_digest(run.tables) == TABLES_SHA256

@@ -546,3 +546,15 @@ def test_the_manifest_lists_every_rounds_stage_results(refined: Refined) -> None
         assert names.count(stage) == 2, names
     assert names.count("learn") == 1 and "relaxation" not in names
     assert all((refined.out / f).is_file() for s in manifest["stages"] for f in s["files"])
+
+
+def test_the_run_keeps_the_task_that_was_run(refined: Refined, tiny_run: Path, task: Task) -> None:
+    """task.toml of a run is the task it ran: the file as given when nothing was overridden (comments kept),
+    the overridden task (here refine.rounds = 1, refine.count = 10) written out otherwise."""
+    from dkl2prism.config import load_task
+
+    assert (tiny_run / "task.toml").read_text() == TINY.read_text()
+    kept = load_task(refined.out / "task.toml")
+    assert (kept.refine.rounds, kept.refine.count) == (1, 10)
+    assert kept == task.with_refinement(1, 10)
+    assert dkl2prism.load_run(refined.out).task == kept

@@ -14,6 +14,7 @@ S-DKL, x1 output on an eighth of a cell: 0.055 wide from the parent's lines, 0.0
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass
 from typing import TYPE_CHECKING, Any
 
@@ -28,7 +29,7 @@ if TYPE_CHECKING:
     from dkl2prism.io.rundir import RunDir
     from dkl2prism.rounds import Round, RoundPlan
 
-RELAXATION_FIELDS = ("lower", "upper", "A_lo", "b_lo", "A_hi", "b_hi", "out_lo", "out_hi")
+RELAXATION_FIELDS = tuple(f.name for f in dataclasses.fields(LinearRelaxation))  # the cache's array names
 
 
 @dataclass(frozen=True)
@@ -50,11 +51,6 @@ class NetworkRelaxations:
         if n == 0:
             return cls(None)
         return cls(tuple(LinearRelaxation(**{f: arrays[f"{a}_{f}"] for f in RELAXATION_FIELDS}) for a in range(n)))
-
-
-def take_relaxation(r: LinearRelaxation, cells: np.ndarray) -> LinearRelaxation:
-    """The relaxation of the cells ``cells`` only (the same numbers: every field is per cell)."""
-    return LinearRelaxation(**{f: getattr(r, f)[cells] for f in RELAXATION_FIELDS})
 
 
 def relax_boxes(model: Any, lo: np.ndarray, hi: np.ndarray, pieces: tuple[int, ...] | None = None,
@@ -138,7 +134,8 @@ class RelaxationStage(ArrayStage):
     def key(self, i: RelaxationInputs) -> str:
         P = i.plan.partition
         return stage_key(self.name, i.learn_key, P.lower, P.upper, i.plan.parent, i.plan.n_kept, list(i.pieces),
-                         None if i.previous is None else i.previous.keys[self.name], code_digest("bounds/crown.py"))
+                         None if i.previous is None else i.previous.keys[self.name],
+                         code_digest("bounds/crown.py", "bounds/stage.py"))
 
     def describe(self, i: RelaxationInputs) -> str:
         new = "" if i.plan.n_kept == 0 else " new"
@@ -195,9 +192,8 @@ class PosteriorStage(ArrayStage):
     def run(self, i: PosteriorInputs, progress: ProgressCallback) -> PosteriorBounds:
         P, new = i.plan.partition, _new_cells(i.plan)
         rel = i.relaxations.per_action
-        new_rel = None if rel is None else tuple(take_relaxation(r, new) for r in rel)
-        if i.plan.n_kept == 0:
-            new_rel = rel  # every cell is new: the relaxations as they are
+        # the new cells' rows of this round's relaxations (every cell is new in the initial round)
+        new_rel = rel if rel is None or i.plan.n_kept == 0 else tuple(r.rows(new) for r in rel)
         fresh = posterior_on_boxes(i.model, P.lower[new], P.upper[new], new_rel, progress)
         if i.plan.n_kept == 0:
             return fresh

@@ -13,14 +13,13 @@ from typing import Any
 
 from dkl2prism.report import Reporter
 
-_EXPORT_SIGNALS = {signal.SIGINT, signal.SIGTERM}  # blocked across the background export's fork (_Export.start)
+# blocked across the background export's fork (BackgroundExport.start)
+_EXPORT_SIGNALS = {signal.SIGINT, signal.SIGTERM}
 
 
 class BackgroundExport:
-    """Writes the IMDP files (DRN, PRISM) of the final round.
-
-    Formatting ~10⁷ floats as text is Python-bound, and Storm's value iteration is single-threaded, so
-    on a multi-core machine the files are written by a forked child process while Storm runs."""
+    """Writes the IMDP files (DRN, PRISM) of the final round: in a forked child on a multi-core machine,
+    in this process otherwise (module docstring)."""
 
     def __init__(self, out: Path, rep: Reporter) -> None:
         self.out, self.rep = out, rep

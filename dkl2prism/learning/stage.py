@@ -48,6 +48,8 @@ def learn(task: Task, data: Dataset | None = None, progress: ProgressCallback | 
     if (pretrained := pretrained_dir(task)) is not None:
         return load_model(pretrained)
     data = load_data(task) if data is None else data
+    if progress is not None:
+        progress(f"{len(data.x)} samples ({data.source})")
     d_a, d_pred, d_hold = split_for_task(data, task.data.n_per_action, task.data.n_pred, task.data.n_holdout, task.seed)
     return train_model(task.model, task.system, d_a, d_pred, d_hold, task.seed, progress=progress)
 

@@ -5,7 +5,7 @@ can be expected to decide, per added state (each split adds one):
 
   1. the look-ahead (when :func:`refine_partition` is given a :class:`ChildModel`): for every undecided
      cell and every dimension d, the two halves are bounded and their IMDP rows built exactly as a
-     refined cell's would be (relaxation as in :func:`child_relaxation`, posterior bounds,
+     refined cell's would be (relaxation as in bounds/stage.py: child_relaxation, posterior bounds,
      transition intervals against the current partition), and one Bellman step is taken against this
      round's values,
 

@@ -33,7 +33,7 @@ class RoundStrategy:
     p_lo: np.ndarray  # (n_cells, n_dfa_states) float64
     p_hi: np.ndarray
     product_states: int
-    record: dict[str, Any] | None  # None in caches written before records were kept
+    record: dict[str, Any]
     product_s: float = 0.0
 
     def to_arrays(self) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
@@ -42,8 +42,7 @@ class RoundStrategy:
 
     @classmethod
     def from_arrays(cls, arrays: dict[str, np.ndarray], meta: dict[str, Any]) -> RoundStrategy:
-        return cls(arrays["strategy"], arrays["p_lo"], arrays["p_hi"], int(meta["product_states"]),
-                   meta.get("synthesis"))
+        return cls(arrays["strategy"], arrays["p_lo"], arrays["p_hi"], int(meta["product_states"]), meta["synthesis"])
 
 
 def make_dfa(task: Task) -> Any:
@@ -77,10 +76,8 @@ def synthesize_round(task: Task, imdp: IMDP, dfa: Any, progress: ProgressCallbac
     return RoundStrategy(strategy, p_lo, p_hi, int(product.n_states), result.record(), product_s)
 
 
-def report_synthesis(record: dict[str, Any] | None, rep: Reporter) -> None:
+def report_synthesis(record: dict[str, Any], rep: Reporter) -> None:
     """One line on what synthesis certified; a loud warning where it could not."""
-    if record is None:
-        return
     if record["certified"]:
         rep.info(f"  synthesis: certified; optimality gap p* - p_lo over the cells: max "
                  f"{record['optimality_gap_max']:.2e}, mean {record['optimality_gap_mean']:.2e}; "
