@@ -79,7 +79,7 @@ class LinearRelaxation:
             raise DataError("on_boxes: 'parent' must be a 1-D integer array of parent box indices")
         if parent.size and (parent.min() < 0 or parent.max() >= self.n_boxes):
             raise DataError(f"on_boxes: parent indices must lie in 0..{self.n_boxes - 1}")
-        lo, hi = _check_boxes(lower, upper, self.lower.shape[1], "on_boxes")
+        lo, hi = check_boxes(lower, upper, self.lower.shape[1], "on_boxes")
         if lo.shape[0] != parent.shape[0]:
             raise DataError(
                 f"on_boxes: got {lo.shape[0]} child boxes but {parent.shape[0]} parent indices; "
@@ -201,7 +201,9 @@ def _first_in_features(net: nn.Sequential) -> int:
     raise ConfigError("the network has no Linear layer")
 
 
-def _check_boxes(lower: object, upper: object, d_in: int, where: str) -> tuple[np.ndarray, np.ndarray]:
+def check_boxes(lower: object, upper: object, d_in: int, where: str) -> tuple[np.ndarray, np.ndarray]:
+    """Boxes [lower, upper] of shape (N, d_in) as float64 arrays (numpy or torch input), or a DataError naming
+    ``where`` for a wrong shape, a non-finite bound or lower > upper."""
     lo = _as_array(lower)
     hi = _as_array(upper)
     if lo.ndim != 2 or lo.shape != hi.shape or lo.shape[1] != d_in:
@@ -348,7 +350,7 @@ def relax_network(
         raise ConfigError(f"lower_slope must be one of {RELU_LOWER_SLOPES}, got {lower_slope!r}")
     maps = affine_chain(net)
     d_in = int(maps[0][0].shape[1])
-    lo_np, hi_np = _check_boxes(lower, upper, d_in, "relax_network")
+    lo_np, hi_np = check_boxes(lower, upper, d_in, "relax_network")
     N = lo_np.shape[0]
     d_out = int(maps[-1][0].shape[0])
     widest = max(int(W.shape[0]) for W, _ in maps) * max(max(int(W.shape[1]) for W, _ in maps), d_in)
@@ -421,7 +423,7 @@ def relax_network_autolirpa(
         ) from exc
     maps = affine_chain(net)
     d_in = int(maps[0][0].shape[1])
-    lo_np, hi_np = _check_boxes(lower, upper, d_in, "relax_network_autolirpa")
+    lo_np, hi_np = check_boxes(lower, upper, d_in, "relax_network_autolirpa")
     import copy
 
     net64 = copy.deepcopy(net).double().eval()
@@ -515,7 +517,7 @@ def relax_network_split(
     """
     maps = affine_chain(net)
     d_in = int(maps[0][0].shape[1])
-    lo_np, hi_np = _check_boxes(lower, upper, d_in, "relax_network_split")
+    lo_np, hi_np = check_boxes(lower, upper, d_in, "relax_network_split")
     k = check_split_pieces(pieces, d_in, "relax_network_split")
     P = int(np.prod(k))
     N = lo_np.shape[0]

@@ -18,7 +18,7 @@ from threadpoolctl import threadpool_limits
 
 from dkl2prism.bounds.artifact import PosteriorBounds
 from dkl2prism.bounds.branch_bound import BranchAndBound, _branch_and_bound_boxes
-from dkl2prism.bounds.crown import LinearRelaxation, relax_network
+from dkl2prism.bounds.crown import LinearRelaxation, check_boxes, relax_network
 from dkl2prism.bounds.enclosures import _EPS, _prepare, _Prepared
 from dkl2prism.bounds.grid1d import _bounds_1d_grid
 from dkl2prism.errors import DataError
@@ -39,21 +39,6 @@ def _gp_box_bounds(
             if grid is not None:
                 return grid
         return _branch_and_bound_boxes(pre, zlo, zhi, bnb)
-
-
-def _check_state_boxes(lower: Any, upper: Any, n: int, where: str) -> tuple[np.ndarray, np.ndarray]:
-    lo = np.asarray(lower, dtype=np.float64)
-    hi = np.asarray(upper, dtype=np.float64)
-    if lo.ndim != 2 or lo.shape != hi.shape or lo.shape[1] != n:
-        raise DataError(
-            f"{where}: lower and upper must both have shape (N, {n}); got {lo.shape} and {hi.shape}"
-        )
-    if not (np.all(np.isfinite(lo)) and np.all(np.isfinite(hi))):
-        raise DataError(f"{where}: box bounds must be finite numbers")
-    if np.any(lo > hi):
-        bad = int(np.flatnonzero(np.any(lo > hi, axis=1))[0])
-        raise DataError(f"{where}: box {bad} has lower > upper ({lo[bad]} > {hi[bad]})")
-    return lo, hi
 
 
 def _state_dim(ap: ActionPosterior) -> int:
@@ -147,7 +132,7 @@ def action_posterior_bounds(
     ``relaxation`` (of these boxes, or of boxes containing them) is given."""
     bnb = bnb or BranchAndBound()
     n = _state_dim(ap)
-    lo, hi = _check_state_boxes(lower, upper, n, "action_posterior_bounds")
+    lo, hi = check_boxes(lower, upper, n, "action_posterior_bounds")
     dims = tuple(range(len(ap.dims)))
     relax = _relaxation_for(ap, lo, hi, relaxation) if _needs_network(ap, dims) else None
     cols = [_dim_bounds(ap, j, lo, hi, relax, bnb) for j in dims]
@@ -187,6 +172,6 @@ def posterior_bounds(
         raise DataError(f"dim {dim} is out of range: the model has output dimensions 0..{len(ap.dims) - 1}")
     bnb = bnb or BranchAndBound()
     n = _state_dim(ap)
-    lo, hi = _check_state_boxes(lower, upper, n, "posterior_bounds")
+    lo, hi = check_boxes(lower, upper, n, "posterior_bounds")
     relax = _relaxation_for(ap, lo, hi, relaxation) if _needs_network(ap, (int(dim),)) else None
     return _dim_bounds(ap, int(dim), lo, hi, relax, bnb)

@@ -32,6 +32,7 @@ from dkl2prism.imdp import IMDP, SINK_ACTION
 from dkl2prism.imdp.rounding import room_below_one
 from dkl2prism.partition import Partition, grid_partition
 from dkl2prism.systems import Box
+from tests.bounds.test_transitions import ref_mass as mass_1d  # one float reference of the Gaussian interval mass
 
 Boxes = PosteriorBounds  # arrays (n_actions, n_cells, n)
 
@@ -39,14 +40,6 @@ Boxes = PosteriorBounds  # arrays (n_actions, n_cells, n)
 def imdp_of(partition: Partition, boxes: Boxes, noise: np.ndarray, names: list[str], **kw: Any) -> IMDP:
     """The IMDP of build_abstraction."""
     return build_abstraction(partition, boxes, noise, names, **kw).imdp
-
-
-def mass_1d(a: np.ndarray, b: np.ndarray, m: np.ndarray, s: np.ndarray) -> np.ndarray:
-    al, be = (a - m) / s, (b - m) / s
-    right = stats.norm.sf(al) - stats.norm.sf(be)
-    left = stats.norm.cdf(be) - stats.norm.cdf(al)
-    mid = 1.0 - stats.norm.cdf(al) - stats.norm.sf(be)
-    return np.where(al >= 0, right, np.where(be <= 0, left, mid))
 
 
 def true_masses(partition: Partition, m: np.ndarray, s: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
