@@ -110,6 +110,12 @@ def build_parser() -> argparse.ArgumentParser:
     overrides.add_argument("--refine-rounds", "--refinements", dest="refine_rounds", type=int, metavar="N",
                            help="refine.rounds: refinement rounds")
     overrides.add_argument("--refine-count", type=int, metavar="K", help="refine.count: cells split per round")
+    compute = r.add_argument_group("compute (where the bounding stages run; the same numbers either way)")
+    compute.add_argument("--dask", metavar="ADDRESS",
+                         help="compute.scheduler: 'local' (a Dask LocalCluster here) or a Dask scheduler's address")
+    compute.add_argument("--workers", type=int, metavar="N", help="compute.workers: processes of a local cluster "
+                         "(alone: a local cluster of N)")
+    compute.add_argument("--device", metavar="DEVICE", help="compute.device: cpu or cuda (CROWN and kernel bounds)")
     output = r.add_argument_group("output")
     output.add_argument("--out", metavar="DIR", help="run directory (default: runs/<task name>)")
     output.add_argument("--no-plots", action="store_true", help="skip the PNG plots")
@@ -311,6 +317,15 @@ def _with_overrides(task: Task, args: argparse.Namespace) -> Task:
     if args.refine_count is not None:
         with _blaming("--refine-count"):
             task = task.with_refinement(None, args.refine_count)
+    if args.dask is not None:
+        with _blaming("--dask"):
+            task = task.with_compute(scheduler=args.dask)
+    if args.workers is not None:
+        with _blaming("--workers"):
+            task = task.with_compute(workers=args.workers)
+    if args.device is not None:
+        with _blaming("--device"):
+            task = task.with_compute(device=args.device)
     return task
 
 

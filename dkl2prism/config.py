@@ -33,11 +33,15 @@ ModelKind = Literal["gp", "nngp", "nngp-l", "f-dkl", "f-dkl-l", "s-dkl", "s-dkl-
 NetworkLayout = Literal["shared", "per_output"]
 SynthesisEngine = Literal["certified", "storm"]
 NoGuaranteeAction = Literal["storm", "lowest"]
+ComputeDevice = Literal["cpu", "cuda"]
 
 MODEL_KINDS: tuple[str, ...] = typing.get_args(ModelKind)
 NETWORK_LAYOUTS: tuple[str, ...] = typing.get_args(NetworkLayout)
 SYNTHESIS_ENGINES: tuple[str, ...] = typing.get_args(SynthesisEngine)
 NO_GUARANTEE_ACTIONS: tuple[str, ...] = typing.get_args(NoGuaranteeAction)
+COMPUTE_DEVICES: tuple[str, ...] = typing.get_args(ComputeDevice)
+# A Dask scheduler's address: tcp://host:port (or tls://, ucx://, inproc://), or host:port
+_SCHEDULER_ADDRESS = re.compile(r"^((tcp|tls|ucx|inproc)://\S+|[A-Za-z0-9_.\-\[\]:]+:\d+)$")
 
 
 @dataclass(frozen=True)
@@ -165,6 +169,34 @@ class RefineConfig:
 
 
 @dataclass(frozen=True)
+class ComputeConfig:
+    """Where the bounding stages run. None of these settings changes a number the run computes on the CPU
+    (the Dask path gives bit-identical results, tested), so none is part of a stage's cache key except the
+    device, whose float64 products may round differently from the CPU's (still soundly: the bounds' rounding
+    allowances hold for any summation order)."""
+
+    # "none": one process, no Dask import (the default); "local": a dask.distributed LocalCluster of
+    # `workers` processes on this machine; otherwise the address of a running Dask scheduler.
+    scheduler: str = "none"
+    workers: int = 2  # worker processes of a "local" cluster (one thread each)
+    device: ComputeDevice = "cpu"  # torch device of the CROWN and kernel-bound products
+
+    def __post_init__(self) -> None:
+        _check_fields(self, "compute")
+        if self.scheduler not in ("none", "local") and not _SCHEDULER_ADDRESS.match(self.scheduler):
+            raise ConfigError(
+                f"compute.scheduler must be 'none', 'local' or a Dask scheduler address such as "
+                f"'tcp://10.0.0.5:8786', got {self.scheduler!r}"
+            )
+        if self.workers < 1:
+            raise ConfigError(f"compute.workers must be ≥ 1, got {self.workers}")
+
+    @property
+    def uses_dask(self) -> bool:
+        return self.scheduler != "none"
+
+
+@dataclass(frozen=True)
 class UserSystemConfig:
     """A system given by numbers only (no simulator): for a task built from a data file."""
 
@@ -189,6 +221,7 @@ class Method:
     abstraction: AbstractionConfig = field(default_factory=AbstractionConfig)
     synthesis: SynthesisConfig = field(default_factory=SynthesisConfig)
     refine: RefineConfig = field(default_factory=RefineConfig)
+    compute: ComputeConfig = field(default_factory=ComputeConfig)
 
     def __post_init__(self) -> None:
         if isinstance(self.seed, bool) or not isinstance(self.seed, numbers.Integral):
@@ -200,7 +233,8 @@ class Method:
 
 
 _METHOD_SECTIONS: dict[str, type] = {"data": DataConfig, "model": ModelConfig, "abstraction": AbstractionConfig,
-                                     "synthesis": SynthesisConfig, "refine": RefineConfig}
+                                     "synthesis": SynthesisConfig, "refine": RefineConfig,
+                                     "compute": ComputeConfig}
 
 
 @dataclass(frozen=True, eq=False)
@@ -337,6 +371,10 @@ class Task:
         return self.method.refine
 
     @property
+    def compute(self) -> ComputeConfig:
+        return self.method.compute
+
+    @property
     def grid_step(self) -> np.ndarray:
         step = self.abstraction.grid_step or self.system.default_grid_step
         if step is None:
@@ -356,6 +394,19 @@ class Task:
             count=self.refine.count if count is None else count,
         )
         return self._with_method(refine=refine)
+
+    def with_compute(self, scheduler: str | None = None, workers: int | None = None,
+                     device: str | None = None) -> Task:
+        """The task with other compute settings (None keeps the value; checked). Giving ``workers`` alone
+        to a task that runs in one process asks for a local cluster of that many workers."""
+        c = self.compute
+        if scheduler is None and workers is not None and not c.uses_dask:
+            scheduler = "local"
+        compute = dataclasses.replace(
+            c, scheduler=c.scheduler if scheduler is None else scheduler,
+            workers=c.workers if workers is None else workers,
+            device=c.device if device is None else typing.cast(ComputeDevice, device))
+        return self._with_method(compute=compute)
 
     def _with_method(self, **sections: Any) -> Task:
         return dataclasses.replace(self, method=dataclasses.replace(self.method, **sections))
@@ -593,7 +644,8 @@ def check_grid(task: Task) -> None:
                     )
 
 
-TOP_KEYS = ["name", "system", "formula", "seed", "regions", "data", "model", "abstraction", "synthesis", "refine"]
+TOP_KEYS = ["name", "system", "formula", "seed", "regions", "data", "model", "abstraction", "synthesis", "refine",
+            "compute"]
 
 
 def load_task(path: str | Path) -> Task:
@@ -626,6 +678,7 @@ def task_from_dict(raw: dict[str, Any], path: Path) -> Task:
         abstraction=build_dataclass(AbstractionConfig, raw.get("abstraction", {}), "abstraction"),
         synthesis=build_dataclass(SynthesisConfig, raw.get("synthesis", {}), "synthesis"),
         refine=build_dataclass(RefineConfig, raw.get("refine", {}), "refine"),
+        compute=build_dataclass(ComputeConfig, raw.get("compute", {}), "compute"),
     )
     problem = Problem(system=system, formula=raw["formula"], regions=_parse_regions(raw["regions"], system))
     return Task(name=raw.get("name", path.stem), problem=problem, method=method, source=str(path))

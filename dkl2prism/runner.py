@@ -88,6 +88,16 @@ def run_task(task: Task, out: str | Path, rep: Reporter | None = None, plots: bo
         unlock_run_dir(Path(out))
 
 
+def _refuse_unbuilt_compute(task: Task) -> None:
+    """[compute] settings whose path is not built yet: refused, never run silently in one process on the CPU."""
+    from dkl2prism.errors import ConfigError
+
+    if task.compute.uses_dask:
+        raise ConfigError(f"compute.scheduler = {task.compute.scheduler!r}: the Dask path is not built yet")
+    if task.compute.device != "cpu":
+        raise ConfigError(f"compute.device = {task.compute.device!r}: only 'cpu' is built yet")
+
+
 def _run_in(task: Task, out: Path, rep: Reporter, plots: bool) -> Run:
     from dkl2prism.export.background import BackgroundExport
     from dkl2prism.io.atomic import atomic_write_text, write_json
@@ -100,6 +110,7 @@ def _run_in(task: Task, out: Path, rep: Reporter, plots: bool) -> Run:
     from dkl2prism.tuning import keep_freed_memory_for_reuse
 
     t_start = time.perf_counter()
+    _refuse_unbuilt_compute(task)
     keep_freed_memory_for_reuse()  # every stage allocates and frees large temporaries in loops (tuning.py)
     dfa = make_dfa(task)  # cheap, and fails early on a bad formula
     rd = RunDir.create(out, _task_text(task), {"task": task.name})

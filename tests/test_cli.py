@@ -196,6 +196,23 @@ def test_run_overrides_and_their_aliases(argv: list[str]) -> None:
     assert task.problem == load_task(TINY).problem
 
 
+def test_compute_flags_set_the_compute_section(capsys: pytest.CaptureFixture[str], tmp_path: Path) -> None:
+    """--dask / --workers / --device set [compute]; --workers alone asks for a local cluster; a bad value is
+    refused before anything runs, naming the flag."""
+    from dkl2prism.config import ComputeConfig, load_task
+
+    def compute(*argv: str) -> ComputeConfig:
+        args = cli.build_parser().parse_args(["run", str(TINY), *argv])
+        return cli._with_overrides(load_task(TINY), args).compute
+
+    assert compute() == ComputeConfig()
+    assert compute("--workers", "3") == ComputeConfig(scheduler="local", workers=3)
+    assert compute("--dask", "tcp://127.0.0.1:8786") == ComputeConfig(scheduler="tcp://127.0.0.1:8786")
+    assert compute("--device", "cuda").device == "cuda"
+    run_rejected(capsys, tmp_path, TINY, r"--workers: compute\.workers must be ≥ 1, got 0", extra=("--workers", "0"))
+    run_rejected(capsys, tmp_path, TINY, r"--dask: compute\.scheduler must be", extra=("--dask", "lokal"))
+
+
 def test_out_is_a_foreign_directory(capsys: pytest.CaptureFixture[str], tmp_path: Path) -> None:
     out = tmp_path / "mine"
     out.mkdir()

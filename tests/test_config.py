@@ -277,6 +277,33 @@ def test_invalid_values_raise_from_the_constructors():
         SynthesisConfig(storm_precision=1.0)
 
 
+def test_compute_settings_are_checked_and_read_back(tmp_path):
+    """[compute]: 'none' (default), 'local' or a scheduler address; workers ≥ 1; device cpu or cuda. A task
+    file's [compute] reads back equal through Task.to_toml."""
+    from dkl2prism.config import ComputeConfig
+
+    assert not ComputeConfig().uses_dask and ComputeConfig().device == "cpu"
+    for scheduler in ("local", "tcp://10.0.0.5:8786", "scheduler.example:8786", "tls://[::1]:8786"):
+        assert ComputeConfig(scheduler=scheduler).uses_dask
+    with pytest.raises(ConfigError, match=r"compute.scheduler must be 'none', 'local' or a Dask scheduler address"):
+        ComputeConfig(scheduler="lokal")
+    with pytest.raises(ConfigError, match=r"compute.workers must be ≥ 1, got 0"):
+        ComputeConfig(workers=0)
+    with pytest.raises(ConfigError, match=r"compute.device must be one of 'cpu', 'cuda', got 'gpu'"):
+        ComputeConfig(device="gpu")
+    task = python_task()
+    assert task.with_compute(workers=3).compute == ComputeConfig(scheduler="local", workers=3)
+    assert task.with_compute(scheduler="tcp://h:1", workers=3).compute.scheduler == "tcp://h:1"
+    path = write(tmp_path, BASE + '\n[compute]\nscheduler = "local"\nworkers = 2\ndevice = "cuda"\n')
+    loaded = load_task(path)
+    assert loaded.compute == ComputeConfig(scheduler="local", workers=2, device="cuda")
+    again = tmp_path / "again.toml"
+    again.write_text(loaded.to_toml())
+    assert load_task(again) == loaded
+    with pytest.raises(ConfigError, match=r"unknown key 'worker' in \[compute\] \(did you mean 'workers'\?\)"):
+        load_task(write(tmp_path, BASE + "\n[compute]\nworker = 2\n"))
+
+
 LITERALS = [
     ("model", "networks", "separate", r"model.networks must be one of 'shared', 'per_output', got 'separate'"),
     ("synthesis", "engine", "certifed", r"one of 'certified', 'storm', got 'certifed' \(did you mean 'certified'\?\)"),
