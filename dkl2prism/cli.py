@@ -119,6 +119,21 @@ def build_parser() -> argparse.ArgumentParser:
     output = r.add_argument_group("output")
     output.add_argument("--out", metavar="DIR", help="run directory (default: runs/<task name>)")
     output.add_argument("--no-plots", action="store_true", help="skip the PNG plots")
+    output.add_argument("--explain", action="store_true",
+                        help="afterwards, decompose Q^? by cause (as 'dkl2prism explain' does)")
+
+    x = sub.add_parser("explain", formatter_class=_HelpFormatter,
+                       help="why cells are undecided: a finished run's Q^? decomposed by cause",
+                       description="For the last round of a finished run, test every undecided cell for: no action "
+                                   "guarantees anything, successors may leave X, successors straddle a region "
+                                   "boundary, nature's freedom (the same strategy on the learned model's point chain "
+                                   "reaches the threshold: an estimate, not a bound), a mean box wider than the cell, "
+                                   "posterior variance above the noise. Prints the table; writes explain.json (and "
+                                   "explain.png) into the run directory.")
+    x.add_argument("run_dir", help="a run directory written by 'dkl2prism run'")
+    output = x.add_argument_group("output")
+    output.add_argument("--json", metavar="FILE", help="also write the result as JSON to FILE")
+    output.add_argument("--no-plots", action="store_true", help="skip explain.png")
 
     a = sub.add_parser("accuracy", formatter_class=_HelpFormatter,
                        help="learning accuracy and calibration (the paper's Table II)",
@@ -258,6 +273,11 @@ def _dispatch(args: argparse.Namespace, rep: Reporter) -> int:
         _preflight(task)
         run = run_task(task, out, rep, plots=not args.no_plots)
         _emit(rep, summary_table(run.summary))
+        if args.explain:
+            _explain(out, rep, None, plots=not args.no_plots)
+        return 0
+    if args.command == "explain":
+        _explain(Path(args.run_dir), rep, Path(args.json) if args.json else None, plots=not args.no_plots)
         return 0
     if args.command == "accuracy":
         from dkl2prism.config import MODEL_KINDS, load_task
@@ -304,6 +324,27 @@ def _dispatch(args: argparse.Namespace, rep: Reporter) -> int:
         _emit(rep, format_validation(report))
         return 0
     raise Dkl2PrismError(f"unknown command {args.command}")
+
+
+def _explain(run_dir: Path, rep: Reporter, json_path: Path | None, plots: bool) -> None:
+    """`dkl2prism explain`: the decomposition of the run's Q^?, printed and written beside the run (under its lock)."""
+    from dkl2prism.explain import explain_run, render
+    from dkl2prism.io.atomic import write_json
+    from dkl2prism.io.rundir import RunDir, run_dir_lock
+
+    RunDir.open(run_dir)  # a directory that is no finished run: its error before anything is printed or locked
+    with run_dir_lock(run_dir), rep.stage("explain", "decomposing Q^? by cause"):
+        x = explain_run(run_dir, rep.progress("explain"))
+        write_json(run_dir / "explain.json", x.to_json())
+        if json_path is not None:
+            write_json(json_path, x.to_json())
+        if plots:
+            from dkl2prism.plots import plot_causes
+            from dkl2prism.runner import load_run
+
+            run = load_run(run_dir)
+            plot_causes(run.task, run.tables, x, run_dir)
+    _emit(rep, render(x))
 
 
 def _with_overrides(task: Task, args: argparse.Namespace) -> Task:

@@ -100,3 +100,31 @@ def plot_run(task: Any, tables: StrategyTables, out: Path, trajectories: list[np
     plt.close(fig)
     files.append("q_map.png")
     return files
+
+
+CAUSE_COLORS = ("#6a1b9a", "#1565c0", "#00838f", "#ef6c00", "#8d6e63", "#ad1457", "#9e9e9e")
+
+
+def plot_causes(task: Any, tables: StrategyTables, explanation: Any, out: Path, at: np.ndarray | None = None) -> str:
+    """Write explain.png into ``out``: the undecided cells coloured by their first cause (dkl2prism/explain.py),
+    decided cells white; returns the file name."""
+    from matplotlib.patches import Patch
+
+    from dkl2prism.explain import CAUSES, DESCRIPTION
+    from dkl2prism.io.atomic import atomic_path
+
+    plt = _mpl()
+    cells = slice_cells(tables, at)
+    palette = np.array([*CAUSE_COLORS, "#ffffff"])
+    first = explanation.first[cells]
+    colors = palette[np.where(first < 0, len(CAUSE_COLORS), first)]
+    where = "" if tables.partition.dim <= 2 else " (slice through the centre of the other coordinates)"
+    fig, ax = plt.subplots(figsize=(7, 6) if tables.partition.dim != 3 else (10, 3.5))
+    _draw(ax, tables, cells, colors, task.regions)
+    ax.legend(handles=[Patch(color=CAUSE_COLORS[i], label=DESCRIPTION[c]) for i, c in enumerate(CAUSES)],
+              loc="upper left", bbox_to_anchor=(1.01, 1), fontsize=8, title="first cause (undecided cells)")
+    ax.set_title(f"{task.name}: why cells are undecided{where}", fontsize=10)
+    with atomic_path(out / "explain.png") as tmp:
+        fig.savefig(tmp, dpi=110, bbox_inches="tight", format="png")
+    plt.close(fig)
+    return "explain.png"
