@@ -30,7 +30,7 @@ nature's response to the candidate (:func:`_shift_direction`): P v' = P v − η
 the solves' residuals, so the check has a margin η per state, and η (16 × v's Bellman residual, at least
 twice the check's own rounding allowance) costs η w(s) at s; where that is large (slowly absorbed states)
 v is first solved again more accurately. Where the check still fails the state is lowered (by its
-deficit divided by one minus its self-loop mass, plus the margin, for ``REPAIR_ROUNDS`` rounds, then to
+deficit divided by one minus its self-loop mass, plus a margin relative to it, for ``REPAIR_ROUNDS`` rounds, then to
 0): lowering keeps every hypothesis, so whatever the loop ends with is certified.
 
 **Upper bound p* of the robust optimum.** :func:`certify_optimum_upper`. If u ∈ [0, 1]ⁿ, u = 1 on the
@@ -84,7 +84,7 @@ REPAIR_ROUNDS = 200  # lower repair rounds before failing states are set to 0 (e
 # tied actions this spreads like value iteration, so it gets more (cheap: only rows that see a raised
 # state are checked again) rounds before the rest is set to 1.
 UPPER_REPAIR_ROUNDS = 200
-REPAIR_MARGIN = 1e-6  # the upper repair raises a failing state by (1 + this) × its excess (plus 4 ulp)
+REPAIR_MARGIN = 1e-6  # a repair moves a failing state by (1 + this) × its excess or deficit (plus 4 ulp)
 POLISH_LOSS = 1e-8  # above this largest shift η·w (100 × below the default precision), v is solved again (evaluate)
 MIN_SHIFT = 1e-13  # η of an evaluation with nothing to certify (no state reaches the target)
 
@@ -423,9 +423,10 @@ def _lower_check_fails(chain: Rows, v: np.ndarray, in_q: np.ndarray, response: G
 def certify_lower(chain: Rows, n: int, target: np.ndarray, ev: Evaluation) -> Certificate:
     """A certified lower bound of min over nature of P(F target) under the chain (module docstring).
 
-    The repair: a failing state s (F(v)(s) < v(s)) is lowered to v(s) − (v(s) − F(v)(s)) / (1 − μ_s) − η w_s,
-    μ_s the mass nature's response puts on s itself (lowering v(s) by δ lowers F(v)(s) by μ_s δ, so this
-    is the value that passes after its own change: Gauss–Seidel on the self-loop), minus the margin. Only
+    The repair: a failing state s (F(v)(s) < v(s)) is lowered to v(s) − (1 + REPAIR_MARGIN)(v(s) − F(v)(s)) /
+    (1 − μ_s) − 4 ulp, μ_s the mass nature's response puts on s itself (lowering v(s) by δ lowers F(v)(s) by
+    μ_s δ, so this is the value that passes after its own change: Gauss–Seidel on the self-loop), with a
+    margin relative to the deficit. Only
     the rows that see a lowered state are checked again (no other row's check can change); after
     REPAIR_ROUNDS rounds the failing states are set to 0, after twice that every live state. A last check
     over every row confirms the result (the bound reported is only ever one that passed it whole)."""
@@ -434,7 +435,6 @@ def certify_lower(chain: Rows, n: int, target: np.ndarray, ev: Evaluation) -> Ce
     eta = ev.shift
     finite = np.isfinite(ev.steps)  # (a state never absorbed gets no candidate: 0)
     v = _shifted(ev.values, ev.steps, eta, is_target, ev.in_q & finite)
-    margin = eta * np.where(finite, np.maximum(ev.steps, 1.0), 1.0)
     self_entry = chain.col == chain.entry_row  # one row per state: row s is state s
     moved = np.zeros(n, dtype=bool)
     reset = np.zeros(n, dtype=bool)
@@ -458,7 +458,13 @@ def certify_lower(chain: Rows, n: int, target: np.ndarray, ev: Evaluation) -> Ce
             mu = np.bincount(sub.entry_row, weights=np.where(self_entry[entries], g.p, 0.0), minlength=check.size)
             mu = np.minimum(mu[failing], 1.0 - 1e-12)
             deficit = (v[fail] - bound[failing]) / (1.0 - mu)
-            v[fail] = np.clip(v[fail] - deficit * (1 + 1e-9) - margin[fail], 0.0, 1.0)
+            # The margin is relative to the deficit (plus a few units of rounding), never η w: where states
+            # are absorbed slowly (w up to 7e5 on a refined 2D product) a fixed η w lowers every failing state
+            # by 1e-8 more than it needs each round, which fails its predecessors by more than their slack
+            # (η ≈ 1e-14 per step) and creeps through the whole slow set to the give-up (938 states set to 0,
+            # gap 1.0); a margin that shrinks with the deficit lets the lowering die out. Any rule is sound:
+            # only the final check decides.
+            v[fail] = np.clip(v[fail] - deficit * (1 + REPAIR_MARGIN) - 4 * np.spacing(v[fail]), 0.0, 1.0)
         elif rounds <= 2 * REPAIR_ROUNDS:
             v[fail] = 0.0
         else:  # give up on what is left: 0 is always a lower bound

@@ -580,3 +580,45 @@ def test_synthesis_certified_and_storm_engines_are_both_sound(seed):
     # the improved strategy is at least as good as Storm's everywhere, and within 1e-6 of the optimum
     assert np.all(certified.p_lo >= by_storm.p_lo - 1e-8)
     assert np.max(optimum - certified.p_lo) < 1e-6
+
+
+def test_a_slowly_absorbed_ring_keeps_a_tight_lower_bound():
+    """p̌ where states are absorbed after ≈ 5·10⁵ steps and the candidate fails at a few of them by a
+    rounding-sized deficit (here forced: the estimate raised by 1e-13 at three states). The lower repair used
+    to subtract η·w (≈ 1e-8 there) from every failing state each round, which failed its predecessors by more
+    than their slack, crept round the ring for 200 rounds and set it to 0 (the refined 2D task of 6 × 150
+    splits: 938 states at 0, Q^yes 78.65 → 66.44 %). Now the result passes the check, lies below the exact
+    value (rational arithmetic) and within 1e-8 of it, and no state is set to 0."""
+    m, eps = 30, 1e-6
+    rows: list[dict[int, tuple[float, float]]] = [{}, {}]  # 0: goal, 1: fail
+    for i in range(m):
+        nxt = 2 + (i + 1) % m
+        goal = eps * (1 + i / m)  # uneven exits: the values differ round the ring
+        rows.append({0: (goal, goal), 1: (eps, eps), nxt: (1 - goal - eps - 1e-9, 1 - goal - eps + 1e-9)})
+    imdp = dtmc(rows)
+    chain = Rows.of(imdp)
+    n = imdp.n_states
+    ev, _ = evaluate(chain, n, np.array([0]))
+    assert np.max(ev.steps) > 1e5
+    values = ev.values.copy()
+    values[[2, 12, 22]] += 1e-13  # a few rounding-sized failures of the candidate
+    cert = certify_lower(chain, n, np.array([0]), dataclasses.replace(ev, values=values))
+    assert cert.reset == 0
+    assert check_lower_certificate(chain, n, np.array([0]), cert.values)
+    # Σ of each row's stored bounds brackets 1 only with the next state at exactly 1 − goal − ε, so the chain
+    # is a point chain: x_i = g_i + r_i x_{i+1} round the ring, solved in exact rational arithmetic
+    lo = imdp.lo
+    g = [Fraction(float(lo[imdp.row_ptr[2 + i]])) for i in range(m)]
+    r = [1 - g[i] - Fraction(eps) for i in range(m)]
+    exact = []
+    for i in range(m):
+        num, prod = Fraction(0), Fraction(1)
+        for k in range(m):
+            j = (i + k) % m
+            num += prod * g[j]
+            prod *= r[j]
+        exact.append(num / (1 - prod))
+    for i in range(m):
+        assert Fraction(float(cert.values[2 + i])) <= exact[i]
+        # within the candidate's designed shift η·w (7e-15 × 4·10⁵ ≈ 3e-9 here) plus the repairs
+        assert exact[i] - Fraction(float(cert.values[2 + i])) < Fraction(1, 10**8)
