@@ -80,8 +80,10 @@ def marginal_boxes(P: Any, b: PosteriorBounds, noise: np.ndarray, action: np.nda
                                                                                        floor=0.0)
         left, right = edges[k0][:, None], edges[k1 + 1][:, None]
         has_l, has_r = k0 > 0, k1 < K - 1
-        lo_l, hi_l = _interval_bounds_from_sigma(x_lo, np.maximum(left, x_lo + 1e-300), m_lo, m_hi, s_lo, s_hi, floor=0.0)
-        lo_r, hi_r = _interval_bounds_from_sigma(np.minimum(right, x_hi - 1e-300), x_hi, m_lo, m_hi, s_lo, s_hi, floor=0.0)
+        lo_l, hi_l = _interval_bounds_from_sigma(x_lo, np.maximum(left, x_lo + 1e-300), m_lo, m_hi, s_lo, s_hi,
+                                                 floor=0.0)
+        lo_r, hi_r = _interval_bounds_from_sigma(np.minimum(right, x_hi - 1e-300), x_hi, m_lo, m_hi, s_lo, s_hi,
+                                                 floor=0.0)
         lo[:, 1], hi[:, 1] = np.where(has_l, lo_l[:, 0], 0.0), np.where(has_l, hi_l[:, 0], 0.0)
         # the right slot sits after the window's last used position, at w − 2 (padding between is [0, 0])
         lo[:, w - 2], hi[:, w - 2] = np.where(has_r, lo_r[:, 0], 0.0), np.where(has_r, hi_r[:, 0], 0.0)
@@ -105,7 +107,7 @@ def o_min(values: np.ndarray, lo: np.ndarray, hi: np.ndarray, maximise: bool) ->
 def bellman(P: Any, tables: Any, boxes: list[Any], states: np.ndarray, value: np.ndarray, upper: bool) -> np.ndarray:
     """T_od^σ(value) at product states ``states`` (pairs c·n_dfa + q) with the boxes of their rows."""
     n_dfa = tables.dfa_delta.shape[0]
-    c, q = states // n_dfa, states % n_dfa
+    q = states % n_dfa
     shape = P.grid_shape.astype(np.int64)
     n = P.dim
     R = states.size
@@ -170,8 +172,8 @@ def run(run_dir: Path, sweeps: int, tol: float) -> dict[str, Any]:
         v.reshape(P.n_cells, n_dfa)[:, rej] = 0.0
         chunks = [(s0, min(s0 + ROW_CHUNK, states.size)) for s0 in range(0, states.size, ROW_CHUNK)]
         box_of = [marginal_boxes(P, b, noise, a[s0:s1], states[s0:s1] // n_dfa) for s0, s1 in chunks]
-        change, k = np.inf, 0
-        for k in range(1, sweeps + 1):
+        change, done = np.inf, 0
+        for done in range(1, sweeps + 1):
             new = v.copy()
             for (s0, s1), bx in zip(chunks, box_of):
                 t = bellman(P, tables, bx, states[s0:s1], v, upper)
@@ -181,7 +183,7 @@ def run(run_dir: Path, sweeps: int, tol: float) -> dict[str, Any]:
             v = new
             if change < tol:
                 break
-        results["p_hi" if upper else "p_lo"] = (v.reshape(P.n_cells, n_dfa), k, change)
+        results["p_hi" if upper else "p_lo"] = (v.reshape(P.n_cells, n_dfa), done, change)
     cells = np.arange(P.n_cells)
     s0 = tables.initial_dfa_state(cells)
     thr = task.synthesis.threshold
