@@ -173,7 +173,8 @@ def run(run_dir: Path, sweeps: int, tol: float) -> dict[str, Any]:
         chunks = [(s0, min(s0 + ROW_CHUNK, states.size)) for s0 in range(0, states.size, ROW_CHUNK)]
         box_of = [marginal_boxes(P, b, noise, a[s0:s1], states[s0:s1] // n_dfa) for s0, s1 in chunks]
         change, done = np.inf, 0
-        for done in range(1, sweeps + 1):
+        while done < sweeps:
+            done += 1
             new = v.copy()
             for (s0, s1), bx in zip(chunks, box_of):
                 t = bellman(P, tables, bx, states[s0:s1], v, upper)
