@@ -97,13 +97,14 @@ def solve_round(task: Task, ctx: StageContext, model: Any, learn_key: str, dfa: 
         return run_stage(st, inputs, ctx, keys[st.name])
 
     pieces = task.abstraction.relax_pieces(plan.partition.dim)
-    relax_inputs = RelaxationInputs(model, learn_key, plan, previous, pieces)
+    device = task.compute.device
+    relax_inputs = RelaxationInputs(model, learn_key, plan, previous, pieces, device)
     if all(ap.network is None for ap in model.actions):  # the plain GP: no network to relax
         keys["relaxation"], relaxations = RelaxationStage().key(relax_inputs), NetworkRelaxations(None)
         ctx.seconds["relaxation"] = 0.0
     else:
         relaxations = stage(RelaxationStage(), relax_inputs)
-    bounds = stage(PosteriorStage(), PosteriorInputs(model, plan, relaxations, keys["relaxation"], previous))
+    bounds = stage(PosteriorStage(), PosteriorInputs(model, plan, relaxations, keys["relaxation"], previous, device))
     imdp = stage(TransitionsStage(), TransitionsInputs(task, plan, bounds, previous))
     ctx.reporter.debug(f"IMDP: {imdp.n_states} states, {imdp.n_rows} rows, {imdp.n_transitions} transitions")
     if on_imdp is not None:

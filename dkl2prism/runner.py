@@ -90,12 +90,12 @@ def run_task(task: Task, out: str | Path, rep: Reporter | None = None, plots: bo
 
 def _refuse_unbuilt_compute(task: Task) -> None:
     """[compute] settings whose path is not built yet: refused, never run silently in one process on the CPU."""
+    from dkl2prism.bounds.device import check_device
     from dkl2prism.errors import ConfigError
 
     if task.compute.uses_dask:
         raise ConfigError(f"compute.scheduler = {task.compute.scheduler!r}: the Dask path is not built yet")
-    if task.compute.device != "cpu":
-        raise ConfigError(f"compute.device = {task.compute.device!r}: only 'cpu' is built yet")
+    check_device(task.compute.device)  # "cuda" without a visible GPU: a ConfigError naming both
 
 
 def _run_in(task: Task, out: Path, rep: Reporter, plots: bool) -> Run:

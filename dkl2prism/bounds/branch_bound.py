@@ -22,6 +22,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from dkl2prism.bounds.device import kernel_ops
 from dkl2prism.bounds.enclosures import (
     _bound_subboxes,
     _concat_subbox_bounds,
@@ -64,6 +65,10 @@ class BranchAndBound:
     # One-dimensional kernel inputs are bounded on a shared grid of this many intervals per lengthscale
     # (0: bound every box directly with branch and bound).
     grid_per_lengthscale: int = 256
+    # The kernel enclosures' array backend (bounds/device.py): None computes them in numpy (the default, and
+    # what [compute] device = "cpu" runs); a torch device ("cuda", or "cpu" to test the torch path without a
+    # GPU) computes them in torch float64 there. Branch and bound's bookkeeping stays in numpy either way.
+    torch_device: str | None = None
 
     def __post_init__(self) -> None:
         sizes = (self.max_subboxes, self.chunk_boxes, self.slice_subboxes, self.var_slice_subboxes)
@@ -75,6 +80,11 @@ class BranchAndBound:
             raise DataError("BranchAndBound: threads must be >= 0 (0: one per available core)")
         if not (self.rel_tol >= 0 and self.abs_tol >= 0):
             raise DataError("BranchAndBound: rel_tol and abs_tol must be >= 0")
+        if self.torch_device is not None and self.interval_cholesky:
+            raise DataError(
+                "BranchAndBound: interval_cholesky has only the numpy form (bounds/reference.py); it does not run "
+                f"on torch device {self.torch_device!r}: leave torch_device None or interval_cholesky False"
+            )
 
 
 NO_SPLITTING = BranchAndBound(max_rounds=0)
@@ -95,17 +105,20 @@ def _bound_in_slices(
         size = bnb.slice_subboxes
         parts = [_bound_subboxes_dense(pre, c[s : s + size], h[s : s + size], True) for s in range(0, len(c), size)]
         return _concat_subbox_bounds(parts)
-    size = bnb.slice_subboxes
+    # the arithmetic in numpy, or in torch on bnb.torch_device (c and h copied there once, results back)
+    xp = kernel_ops(bnb.torch_device)
+    cx, hx = xp.asarray(c), xp.asarray(h)
+    size = xp.slice_size(bnb.slice_subboxes)
     parts = [
-        _bound_subboxes(pre, c[s : s + size], h[s : s + size], False, want_seen, termwise, False)
+        _bound_subboxes(pre, cx[s : s + size], hx[s : s + size], False, want_seen, termwise, False, xp)
         for s in range(0, c.shape[0], size)
     ]
     sb = _concat_subbox_bounds(parts)
     if variance:
-        vsize = bnb.var_slice_subboxes
+        vsize = xp.slice_size(bnb.var_slice_subboxes)
         for s in range(0, c.shape[0], vsize):
             e = min(c.shape[0], s + vsize)
-            sb.var_lo[s:e], sb.var_hi[s:e], sb.var_seen[s:e] = _variance_bounds(pre, c[s:e], h[s:e])
+            sb.var_lo[s:e], sb.var_hi[s:e], sb.var_seen[s:e] = _variance_bounds(pre, cx[s:e], hx[s:e], xp)
     return sb
 
 

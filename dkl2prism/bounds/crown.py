@@ -21,6 +21,18 @@ Boxes are a batch axis (chunked to bound memory). Everything is float64; the exa
 then widened by a margin that covers float64 rounding (docs/soundness.md §3): with mag_k the magnitude bound
 mag_0 = max(|lower|, |upper|), mag_k = |W_k| mag_{k-1} + |b_k|, every rounding error in evaluating g or the
 bounds is far below 1e-10 * (1 + mag_K) for any realistic depth and width (it is ~ depth * width * 2^-53).
+
+On a device (``relax_network(..., device="cuda")``, [compute] device): the backward products run there in
+float64 and come back as numpy float64; the margin, the magnitudes and the concretisation stay on the CPU.
+The margin needs no change: each rounding step of the pass is a float64 sum of products (a matrix product,
+an einsum, an affine map) or an exactly rounded element-wise operation (clamp, a product, a quotient of
+the chord slope), whose error obeys the a-priori bound |fl(Σ x_i y_i) − Σ x_i y_i| ≤ γ_n Σ |x_i y_i|,
+γ_n = n 2^-53 / (1 − n 2^-53), for ANY summation order and with or without fused multiply-adds (an FMA
+rounds once). Summed over the layers these stay below depth · width · 2^-53 · (1 + mag_K) up to a small
+factor, far inside 1e-10 (1 + mag_K); none of it assumes the CPU's order or bits. The ReLU lines are taken
+from whatever l, u the device computed: the relaxation of relu over [l, u] is exact arithmetic on those
+numbers, and an l or u off by a rounding error moves the bound by no more than that error times |W|, which
+is the same a-priori term (docs/soundness.md §3).
 """
 
 from __future__ import annotations
@@ -33,6 +45,7 @@ import numpy as np
 import torch
 from torch import nn
 
+from dkl2prism.bounds.device import cpu_threads, torch_device
 from dkl2prism.errors import ConfigError, DataError, ToolError
 
 # Relative float margin (see module docstring) and the bound on elements of the largest intermediate array
@@ -340,11 +353,13 @@ def relax_network(
     lower: np.ndarray | torch.Tensor,
     upper: np.ndarray | torch.Tensor,
     lower_slope: str = "adaptive",
+    device: str | torch.device = "cpu",
 ) -> LinearRelaxation:
     """CROWN linear bounds of ``net`` (an nn.Sequential of Linear/ReLU) over the boxes [lower[i], upper[i]].
 
     ``lower_slope`` picks the lower line of unstable ReLUs: "adaptive" (slope 1 if u >= -l else 0, CROWN's
-    default) or "parallel" (the upper line's slope). Both are sound.
+    default) or "parallel" (the upper line's slope). Both are sound. ``device``: the torch device of the
+    backward pass (module docstring); the result is numpy float64 on the CPU either way.
     """
     if lower_slope not in RELU_LOWER_SLOPES:
         raise ConfigError(f"lower_slope must be one of {RELU_LOWER_SLOPES}, got {lower_slope!r}")
@@ -356,19 +371,18 @@ def relax_network(
     widest = max(int(W.shape[0]) for W, _ in maps) * max(max(int(W.shape[1]) for W, _ in maps), d_in)
     chunk = max(1, _CHUNK_ELEMENTS // max(widest, 1))
     parts: list[tuple[np.ndarray, ...]] = []
-    threads = torch.get_num_threads()
-    # One intra-op thread: the products per chunk are small, and torch's OpenMP threads spin between them;
-    # on the 2-core development machine under load, 2 threads took 8.3 s per Dubins action against 0.86 s.
-    torch.set_num_threads(1)
-    try:
-        with torch.no_grad():
-            for s in range(0, N, chunk):
-                lo = torch.from_numpy(lo_np[s : s + chunk])
-                hi = torch.from_numpy(hi_np[s : s + chunk])
-                parts.append(tuple(t.numpy() for t in _crown_chunk(maps, lo, hi, lower_slope)))
-            mag = _magnitude(maps, lo_np, hi_np)
-    finally:
-        torch.set_num_threads(threads)
+    dev = torch_device(device)
+    # the maps on the device (on the CPU: the same tensors; .to and .cpu return their argument there)
+    maps_dev = [(W.to(dev), b.to(dev)) for W, b in maps]
+    # One intra-op thread on the CPU: the products per chunk are small, and torch's OpenMP threads spin
+    # between them; on the 2-core development machine under load, 2 threads took 8.3 s per Dubins action
+    # against 0.86 s.
+    with cpu_threads(dev), torch.no_grad():
+        for s in range(0, N, chunk):
+            lo = torch.from_numpy(lo_np[s : s + chunk]).to(dev)
+            hi = torch.from_numpy(hi_np[s : s + chunk]).to(dev)
+            parts.append(tuple(t.cpu().numpy() for t in _crown_chunk(maps_dev, lo, hi, lower_slope)))
+        mag = _magnitude(maps, lo_np, hi_np)
     if N == 0:
         empty3 = np.zeros((0, d_out, d_in))
         empty2 = np.zeros((0, d_out))
@@ -452,6 +466,8 @@ def relax_network_autolirpa(
 # 5.3 s with 65,536 (user 2.1 s, sys 3.0 s: fresh pages for every 134 MB intermediate of a 4,096-box chunk).
 _SPLIT_CHUNK_SUBBOXES = 64
 _SPLIT_CHUNK_BOXES = 256
+# On a GPU every call launches some hundred kernels: batches as large as relax_network's own chunks.
+_SPLIT_DEVICE_BATCH = 4096
 
 
 def check_split_pieces(pieces: Sequence[int] | np.ndarray, d_in: int, where: str) -> np.ndarray:
@@ -499,6 +515,7 @@ def relax_network_split(
     upper: np.ndarray | torch.Tensor,
     pieces: Sequence[int] | np.ndarray,
     lower_slope: str = "adaptive",
+    device: str | torch.device = "cpu",
 ) -> LinearRelaxation:
     """:func:`relax_network` over each box, with an output box tightened by relaxing sub-boxes.
 
@@ -514,6 +531,7 @@ def relax_network_split(
     slack grows with the box's width (sys5d, cells ≈ 1.15 data standard deviations wide in x3..x5: median
     output width in x1 1.12 for the cell, 0.51 with 2×2×2 sub-boxes in x3..x5, sampled range 0.16).
     Cost: P CROWN passes per box. ``pieces`` all 1 returns :func:`relax_network`'s result unchanged.
+    ``device``: as for :func:`relax_network` (off the CPU in larger batches).
     """
     maps = affine_chain(net)
     d_in = int(maps[0][0].shape[1])
@@ -522,17 +540,20 @@ def relax_network_split(
     P = int(np.prod(k))
     N = lo_np.shape[0]
     if P == 1 or N == 0:
-        return relax_network(net, lo_np, hi_np, lower_slope)
-    whole = LinearRelaxation.concat([relax_network(net, lo_np[s : s + _SPLIT_CHUNK_BOXES],
-                                                   hi_np[s : s + _SPLIT_CHUNK_BOXES], lower_slope)
-                                     for s in range(0, N, _SPLIT_CHUNK_BOXES)])
+        return relax_network(net, lo_np, hi_np, lower_slope, device)
+    on_cpu = torch_device(device).type == "cpu"
+    n_boxes = _SPLIT_CHUNK_BOXES if on_cpu else _SPLIT_DEVICE_BATCH
+    n_sub = _SPLIT_CHUNK_SUBBOXES if on_cpu else _SPLIT_DEVICE_BATCH
+    whole = LinearRelaxation.concat([relax_network(net, lo_np[s : s + n_boxes], hi_np[s : s + n_boxes],
+                                                   lower_slope, device)
+                                     for s in range(0, N, n_boxes)])
     hull_lo = np.empty_like(whole.out_lo)
     hull_hi = np.empty_like(whole.out_hi)
-    per_call = max(1, _SPLIT_CHUNK_SUBBOXES // P)  # boxes per call: their sub-boxes are one batch
+    per_call = max(1, n_sub // P)  # boxes per call: their sub-boxes are one batch
     for s in range(0, N, per_call):
         e = min(N, s + per_call)
         sub_lo, sub_hi = split_boxes(lo_np[s:e], hi_np[s:e], k)
-        r = relax_network(net, sub_lo.reshape(-1, d_in), sub_hi.reshape(-1, d_in), lower_slope)
+        r = relax_network(net, sub_lo.reshape(-1, d_in), sub_hi.reshape(-1, d_in), lower_slope, device)
         hull_lo[s:e] = r.out_lo.reshape(e - s, P, -1).min(axis=1)
         hull_hi[s:e] = r.out_hi.reshape(e - s, P, -1).max(axis=1)
     out_lo = np.maximum(whole.out_lo, hull_lo)

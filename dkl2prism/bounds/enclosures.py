@@ -44,11 +44,12 @@ interval_cholesky.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 from scipy.linalg import solve_triangular
-from scipy.linalg.blas import dtrmm
 
+from dkl2prism.bounds.device import NUMPY
 from dkl2prism.errors import DataError
 from dkl2prism.learning.posterior import DimPosterior
 
@@ -124,13 +125,13 @@ def _prepare(dp: DimPosterior) -> _Prepared:
     )
 
 
-def _taylor_f(x: np.ndarray) -> np.ndarray:
+def _taylor_f(x: Any, xp: Any = NUMPY) -> Any:
     """An upper bound of f(x) = 1 - e^-x + x - 2x e^-x (x >= 0): the alternating series
     1.5 x^2 - 5/6 x^3 + 7/24 x^4 (terms decreasing, ending on a positive one) below x = 0.01, where the
     closed form cancels, the closed form above; widened by a relative 1e-9 for rounding."""
     series = x * x * (1.5 - x * (5.0 / 6.0 - x * (7.0 / 24.0)))
-    closed = -np.expm1(-x) + x - 2.0 * x * np.exp(-x)
-    return np.where(x < 0.01, series, closed) * (1.0 + 1e-9) + 1e-300
+    closed = -xp.expm1(-x) + x - 2.0 * x * xp.exp(-x)
+    return xp.where(x < 0.01, series, closed) * (1.0 + 1e-9) + 1e-300
 
 
 @dataclass(frozen=True)
@@ -163,74 +164,77 @@ class _SubBoxBounds:
 
 
 def _upper_lines(
-    alpha: np.ndarray, tmin: np.ndarray, emin: np.ndarray, sc: np.ndarray, t0: np.ndarray, e0: np.ndarray
-) -> tuple[tuple[np.ndarray, np.ndarray], tuple[np.ndarray, np.ndarray]]:
+    alpha: Any, tmin: Any, emin: Any, sc: Any, t0: Any, e0: Any, xp: Any = NUMPY
+) -> tuple[tuple[Any, Any], tuple[Any, Any]]:
     """Coefficients (beta, const), each (S, m), of the upper lines of sum_i alpha_i exp(-t_i) and of
     sum_i -alpha_i exp(-t_i): the chord for a positive coefficient, the tangent at t0 for a negative one
     (see _mean_upper_quadratic). With a = |alpha_i|, chord: beta = a sc, const = a (emin - sc tmin);
     tangent: beta = a e0, const = -a e0 (1 + t0) (a zero coefficient gives 0 either way)."""
-    mag = np.abs(alpha)[None, :]
+    mag = xp.abs(alpha)[None, :]
     chord_b = mag * sc
     chord_c = mag * (emin - sc * tmin)
     tan_b = mag * e0
     tan_c = -tan_b * (1.0 + t0)
     pos, neg = (alpha > 0)[None, :], (alpha < 0)[None, :]
-    upper = (np.where(pos, chord_b, tan_b), np.where(pos, chord_c, tan_c))
-    lower = (np.where(neg, chord_b, tan_b), np.where(neg, chord_c, tan_c))
+    upper = (xp.where(pos, chord_b, tan_b), xp.where(pos, chord_c, tan_c))
+    lower = (xp.where(neg, chord_b, tan_b), xp.where(neg, chord_c, tan_c))
     return upper, lower
 
 
 def _separable_max(
     pre: _Prepared,
-    beta: np.ndarray,
-    const: np.ndarray,
-    ys: list[np.ndarray],
-    t0: np.ndarray,
-    h: np.ndarray,
-) -> tuple[np.ndarray, np.ndarray]:
+    beta: Any,
+    const: Any,
+    ys: list[Any],
+    t0: Any,
+    h: Any,
+    xp: Any = NUMPY,
+) -> tuple[Any, Any]:
     """max over w in [-h, h] of sum_i (const_i + beta_i t_i(w)), t_i(w) = gamma |y_i - w|^2, and the
     maximiser (the same maths as _mean_upper_quadratic; ys holds y's coordinates as (S, m) arrays and
     t0 = gamma sum_d y_d^2)."""
     g = pre.gamma
-    B = np.sum(beta, axis=1)
-    v = np.stack([np.einsum("sm,sm->s", beta, yd) for yd in ys], axis=1)  # (S, p)
+    B = xp.sum(beta, axis=1)
+    v = xp.stack([xp.einsum("sm,sm->s", beta, yd) for yd in ys], axis=1)  # (S, p)
     # gamma sum_i beta_i |y_i|^2 = sum_i beta_i t0_i
-    base = np.sum(const, axis=1) + np.einsum("sm,sm->s", beta, t0)
+    base = xp.sum(const, axis=1) + xp.einsum("sm,sm->s", beta, t0)
     q_plus = g * (B[:, None] * h * h - 2.0 * v * h)
     q_minus = g * (B[:, None] * h * h + 2.0 * v * h)
     concave = B < 0
-    safe_B = np.where(concave, B, -1.0)
-    w_star = np.clip(v / safe_B[:, None], -h, h)
-    q_star = np.where(concave[:, None], g * (B[:, None] * w_star * w_star - 2.0 * v * w_star), -np.inf)
-    q = np.stack([q_minus, q_plus, q_star])
-    pick = np.argmax(q, axis=0)
-    w = np.where(pick == 0, -h, np.where(pick == 1, h, w_star))
-    return base + np.max(q, axis=0).sum(axis=1), w
+    safe_B = xp.where(concave, B, -1.0)
+    w_star = xp.clip(v / safe_B[:, None], -h, h)
+    q_star = xp.where(concave[:, None], g * (B[:, None] * w_star * w_star - 2.0 * v * w_star), -xp.inf)
+    q = xp.stack([q_minus, q_plus, q_star])
+    pick = xp.argmax(q, axis=0)
+    w = xp.where(pick == 0, -h, xp.where(pick == 1, h, w_star))
+    return base + xp.max(q, axis=0).sum(axis=1), w
 
 
-def _mean_at_fast(pre: _Prepared, z: np.ndarray) -> np.ndarray:
+def _mean_at_fast(pre: _Prepared, z: Any, xp: Any = NUMPY) -> Any:
     """mu at the points z (S, p) with |z - z_i|^2 = |z|^2 + |z_i|^2 - 2 z.z_i (one BLAS product).
 
     Only for attained values (steering and pruning): the expansion's rounding error in t_i is below
     ~8 eps gamma (|z|^2 + |z_i|^2), so the error in mu is below 8 eps s2 |alpha|_1 gamma (|z|^2 + max|z_i|^2),
     far inside the margin 2 * (mean_margin_base + 2 mean_margin_per_z2 |z|^2) that pruning allows them."""
-    zt = pre.z_train
+    k = xp.constants(pre)
+    zt = k.z_train
     t = z @ (-2.0 * zt.T)
-    t += np.sum(z * z, axis=1)[:, None]
-    t += np.sum(zt * zt, axis=1)[None, :]
+    t += xp.sum(z * z, axis=1)[:, None]
+    t += xp.sum(zt * zt, axis=1)[None, :]
     t *= -pre.gamma
-    np.exp(t, out=t)
-    return pre.s2 * (t @ pre.alpha)
+    xp.exp(t, out=t)
+    return pre.s2 * (t @ k.alpha)
 
 
 def _bound_subboxes(
     pre: _Prepared,
-    c: np.ndarray,
-    h: np.ndarray,
+    c: Any,
+    h: Any,
     interval_cholesky: bool = False,
     want_seen: bool = True,
     termwise: bool = True,
     variance: bool = True,
+    xp: Any = NUMPY,
 ) -> _SubBoxBounds:
     """Sound bounds (standardised units, margins included) over the boxes [c - h, c + h] (S, p).
 
@@ -244,84 +248,90 @@ def _bound_subboxes(
     lines) and keeps the RKHS ones; variance False leaves out the variance (its fields are NaN, the caller
     supplies bounds valid on a box containing this one). Leaving out enclosures of an intersection keeps it
     sound, only (possibly) wider; branch_bound._bnb_chunk does it where the parent box showed they would not
-    help."""
+    help.
+
+    ``xp`` is the array namespace (bounds/device.py): numpy (c, h numpy arrays; the default) or torch on a
+    device (c, h tensors there). The result is numpy either way."""
     s2, g = pre.s2, pre.gamma
     S_, p_ = c.shape
-    m_ = pre.z_train.shape[0]
-    ys = [pre.z_train[None, :, d] - c[:, d : d + 1] for d in range(p_)]  # y_d = z_{i,d} - c_d (S, m)
-    t0 = np.zeros((S_, m_))
+    k = xp.constants(pre)
+    m_ = k.z_train.shape[0]
+    ys = [k.z_train[None, :, d] - c[:, d : d + 1] for d in range(p_)]  # y_d = z_{i,d} - c_d (S, m)
+    t0 = xp.zeros((S_, m_))
     for yd in ys:
         t0 += yd * yd
     t0 *= g
-    e0 = np.exp(-t0)
-    a = pre.alpha[None, :]
-    mu_c = s2 * (e0 @ pre.alpha)
+    e0 = xp.exp(-t0)
+    a = k.alpha[None, :]
+    mu_c = s2 * (e0 @ k.alpha)
     if termwise:
-        tmin = np.zeros((S_, m_))
-        tmax = np.zeros((S_, m_))
+        tmin = xp.zeros((S_, m_))
+        tmax = xp.zeros((S_, m_))
         for d, yd in enumerate(ys):
-            ay = np.abs(yd)
+            ay = xp.abs(yd)
             hd = h[:, d : d + 1]
-            near = np.maximum(ay - hd, 0.0)
+            near = xp.maximum(ay - hd, 0.0)
             tmin += near * near
             far = ay + hd
             tmax += far * far
         tmin *= g
         tmax *= g
-        emin, emax = np.exp(-tmin), np.exp(-tmax)
-        ap, an = np.maximum(a, 0.0), np.minimum(a, 0.0)
-        hi_int = s2 * np.sum(ap * emin + an * emax, axis=1)
-        lo_int = s2 * np.sum(ap * emax + an * emin, axis=1)
+        emin, emax = xp.exp(-tmin), xp.exp(-tmax)
+        ap, an = xp.maximum(a, 0.0), xp.minimum(a, 0.0)
+        hi_int = s2 * xp.sum(ap * emin + an * emax, axis=1)
+        lo_int = s2 * xp.sum(ap * emax + an * emin, axis=1)
         dt = tmax - tmin
         small = dt < 1e-12
-        safe_dt = np.where(small, 1.0, dt)
-        sc = emin * np.where(small, -1.0 + 0.5 * dt, np.expm1(-dt) / safe_dt)
-        (b_hi, c_hi), (b_lo, c_lo) = _upper_lines(pre.alpha, tmin, emin, sc, t0, e0)
+        safe_dt = xp.where(small, 1.0, dt)
+        sc = emin * xp.where(small, -1.0 + 0.5 * dt, xp.expm1(-dt) / safe_dt)
+        (b_hi, c_hi), (b_lo, c_lo) = _upper_lines(k.alpha, tmin, emin, sc, t0, e0, xp)
         del sc, dt, safe_dt, small, tmin, tmax, emin, emax
-        hi1, w_hi = _separable_max(pre, b_hi, c_hi, ys, t0, h)
-        nlo1, w_lo = _separable_max(pre, b_lo, c_lo, ys, t0, h)
+        hi1, w_hi = _separable_max(pre, b_hi, c_hi, ys, t0, h, xp)
+        nlo1, w_lo = _separable_max(pre, b_lo, c_lo, ys, t0, h, xp)
         del b_hi, c_hi, b_lo, c_lo
-        hi_tw = np.minimum(hi_int, s2 * hi1)
-        lo_tw = np.maximum(lo_int, -s2 * nlo1)
-    r2 = np.sum(h * h, axis=1)
-    dk = np.sqrt(2.0 * s2 * -np.expm1(-g * r2)) * (1.0 + 1e-12)
+        hi_tw = xp.minimum(hi_int, s2 * hi1)
+        lo_tw = xp.maximum(lo_int, -s2 * nlo1)
+    r2 = xp.sum(h * h, axis=1)
+    dk = xp.sqrt(2.0 * s2 * -xp.expm1(-g * r2)) * (1.0 + 1e-12)
     hi_rk = mu_c + pre.rkhs_norm * dk
     lo_rk = mu_c - pre.rkhs_norm * dk
     ae0 = a * e0
-    grad = 2.0 * g * s2 * np.stack([np.einsum("sm,sm->s", ae0, yd) for yd in ys], axis=1)
-    taylor = pre.rkhs_norm * np.sqrt(2.0 * s2 * _taylor_f(g * r2))
-    lin = np.sum(np.abs(grad) * h, axis=1)
-    hi_rk = np.minimum(hi_rk, mu_c + lin + taylor)
-    lo_rk = np.maximum(lo_rk, mu_c - lin - taylor)
-    zmax2 = np.sum((np.abs(c) + h) ** 2, axis=1)
+    grad = 2.0 * g * s2 * xp.stack([xp.einsum("sm,sm->s", ae0, yd) for yd in ys], axis=1)
+    taylor = pre.rkhs_norm * xp.sqrt(2.0 * s2 * _taylor_f(g * r2, xp))
+    lin = xp.sum(xp.abs(grad) * h, axis=1)
+    hi_rk = xp.minimum(hi_rk, mu_c + lin + taylor)
+    lo_rk = xp.maximum(lo_rk, mu_c - lin - taylor)
+    zmax2 = xp.sum((xp.abs(c) + h) ** 2, axis=1)
     mm = pre.mean_margin_base + pre.mean_margin_per_z2 * zmax2 * 2.0
     if termwise:
-        mean_hi = np.minimum(hi_tw, hi_rk) + mm
-        mean_lo = np.maximum(lo_tw, lo_rk) - mm
+        mean_hi = xp.minimum(hi_tw, hi_rk) + mm
+        mean_lo = xp.maximum(lo_tw, lo_rk) - mm
         termwise_won = (hi_tw < hi_rk) | (lo_tw > lo_rk)
     else:
         mean_hi = hi_rk + mm
         mean_lo = lo_rk - mm
         termwise_won = np.zeros(S_, dtype=bool)
         # attained-value candidates: the corners that maximise / minimise the linear Taylor term
-        w_hi = np.sign(grad) * h
+        w_hi = xp.sign(grad) * h
         w_lo = -w_hi
     if variance:
-        var_lo, var_hi, var_seen = _variance_taylor(pre, ys, e0, h, r2, dk)
+        var_lo, var_hi, var_seen = _variance_taylor(pre, ys, e0, h, r2, dk, xp)
     else:
         var_lo, var_hi, var_seen = (np.full(S_, np.nan) for _ in range(3))  # three arrays: filled in place
     if want_seen:
-        mu_pts = _mean_at_fast(pre, np.concatenate([c + w_hi, c + w_lo]))
+        mu_pts = _mean_at_fast(pre, xp.concatenate([c + w_hi, c + w_lo]), xp)
         mu_hi_pt, mu_lo_pt = mu_pts[:S_], mu_pts[S_:]
     else:
         mu_hi_pt = mu_lo_pt = mu_c
-    return _SubBoxBounds.with_points(mean_lo, mean_hi, var_lo, var_hi, (mu_c, mu_lo_pt, mu_hi_pt), var_seen,
-                                  termwise_won)
+    back = xp.to_numpy
+    return _SubBoxBounds.with_points(back(mean_lo), back(mean_hi), back(var_lo), back(var_hi),
+                                     (back(mu_c), back(mu_lo_pt), back(mu_hi_pt)), back(var_seen),
+                                     back(termwise_won))
 
 
 def _variance_taylor(
-    pre: _Prepared, ys: list[np.ndarray], e0: np.ndarray, h: np.ndarray, r2: np.ndarray, dk: np.ndarray
-) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    pre: _Prepared, ys: list[Any], e0: Any, h: Any, r2: Any, dk: Any, xp: Any = NUMPY
+) -> tuple[Any, Any, Any]:
     """(var_lo, var_hi, var at the centres) from the Lipschitz and first-order Taylor bounds.
 
     Lipschitz: sigma(c) - D <= sigma(z) <= sigma(c) + D with D = dk (module docstring), sigma(c) rounded
@@ -331,48 +341,47 @@ def _variance_taylor(
     remainder (module docstring; psi = T^(1/2) phi with 0 <= T <= I). |psi_c + w.grad psi_c|^2 =
     var_c + 2 w.g + w^T H w with g = -v_c^T V_J, H = 2 gamma s2 I - V_J^T V_J (V_J = L^{-1} dk(Z, c)/dc);
     H is a Gram matrix (PSD), so 0 <= w^T H w <= |h|^T |H| |h|. The same maths in (S, m, p) form:
-    reference._bound_subboxes_dense."""
+    reference._bound_subboxes_dense. Arrays of ``xp`` (bounds/device.py), results too."""
     s2, g = pre.s2, pre.gamma
     S_, m_ = e0.shape
     p_ = len(ys)
-    # variance: one BLAS product for L^{-1} k(Z, c) and the p columns of L^{-1} dk(Z, c)/dc
-    k_and_J = np.empty((p_ + 1, S_, m_))
+    # variance: one triangular product for L^{-1} k(Z, c) and the p columns of L^{-1} dk(Z, c)/dc
+    k_and_J = xp.empty((p_ + 1, S_, m_))
     k_and_J[0] = s2 * e0
     for d, yd in enumerate(ys):
-        np.multiply(yd, (2.0 * g * s2) * e0, out=k_and_J[d + 1])
-    # rows @ L^{-1}^T as the triangular product L^{-1} @ rows^T (BLAS trmm: the same sums of products as
-    # the dense product over the nonzero lower triangle, at half the work; rows^T is a Fortran view).
+        xp.multiply(yd, (2.0 * g * s2) * e0, out=k_and_J[d + 1])
+    # rows @ L^{-1}^T (numpy: BLAS trmm on the lower triangle; bounds/device.py)
     rows = k_and_J.reshape((p_ + 1) * S_, m_)
-    prod = dtrmm(1.0, pre.linv_f, rows.T, lower=1, overwrite_b=1).T.reshape(p_ + 1, S_, m_)
+    prod = xp.rows_times_linv_t(xp.constants(pre), rows).reshape(p_ + 1, S_, m_)
     v_c = prod[0]
     VJ = prod[1:]  # (p, S, m)
-    var_c = s2 - np.einsum("sm,sm->s", v_c, v_c)
+    var_c = s2 - xp.einsum("sm,sm->s", v_c, v_c)
     vm = pre.var_margin
-    sd_hi = np.sqrt(np.maximum(var_c + vm, 0.0))
-    sd_lo = np.sqrt(np.maximum(var_c - vm, 0.0))
+    sd_hi = xp.sqrt(xp.maximum(var_c + vm, 0.0))
+    sd_lo = xp.sqrt(xp.maximum(var_c - vm, 0.0))
     var_hi_lip = (sd_hi + dk) ** 2
-    var_lo_lip = np.maximum(sd_lo - dk, 0.0) ** 2
-    gvec = -np.stack([np.einsum("sm,sm->s", v_c, VJ[d]) for d in range(p_)], axis=1)
-    H = np.empty((S_, p_, p_))
+    var_lo_lip = xp.maximum(sd_lo - dk, 0.0) ** 2
+    gvec = -xp.stack([xp.einsum("sm,sm->s", v_c, VJ[d]) for d in range(p_)], axis=1)
+    H = xp.empty((S_, p_, p_))
     for d in range(p_):
         for e in range(d, p_):
-            H[:, d, e] = -np.einsum("sm,sm->s", VJ[d], VJ[e])
+            H[:, d, e] = -xp.einsum("sm,sm->s", VJ[d], VJ[e])
             H[:, e, d] = H[:, d, e]
-    H[:, np.arange(p_), np.arange(p_)] += 2.0 * g * s2
-    quad_hi = np.einsum("sp,spq,sq->s", h, np.abs(H), h)
-    lin_v = 2.0 * np.sum(np.abs(gvec) * h, axis=1)
-    qm = 4.0 * vm * (1.0 + 2.0 * g * np.sum(h, axis=1) ** 2)
-    sqrt_e = np.sqrt(2.0 * s2 * _taylor_f(g * r2))
-    q_hi = np.sqrt(np.maximum(var_c + lin_v + quad_hi + qm, 0.0))
-    q_lo = np.sqrt(np.maximum(var_c - lin_v - qm, 0.0))
+    H[:, xp.arange(p_), xp.arange(p_)] += 2.0 * g * s2
+    quad_hi = xp.einsum("sp,spq,sq->s", h, xp.abs(H), h)
+    lin_v = 2.0 * xp.sum(xp.abs(gvec) * h, axis=1)
+    qm = 4.0 * vm * (1.0 + 2.0 * g * xp.sum(h, axis=1) ** 2)
+    sqrt_e = xp.sqrt(2.0 * s2 * _taylor_f(g * r2, xp))
+    q_hi = xp.sqrt(xp.maximum(var_c + lin_v + quad_hi + qm, 0.0))
+    q_lo = xp.sqrt(xp.maximum(var_c - lin_v - qm, 0.0))
     var_hi_tay = (q_hi + sqrt_e) ** 2
-    var_lo_tay = np.maximum(q_lo - sqrt_e, 0.0) ** 2
-    var_hi_lip = np.minimum(var_hi_lip, var_hi_tay)
-    var_lo_lip = np.maximum(var_lo_lip, var_lo_tay)
-    var_hi = np.minimum(var_hi_lip, s2 + vm) + vm
-    var_lo = np.maximum(var_lo_lip, 0.0)
-    var_lo = np.maximum(var_lo - vm, 0.0)
-    return var_lo, var_hi, np.clip(var_c, 0.0, s2)
+    var_lo_tay = xp.maximum(q_lo - sqrt_e, 0.0) ** 2
+    var_hi_lip = xp.minimum(var_hi_lip, var_hi_tay)
+    var_lo_lip = xp.maximum(var_lo_lip, var_lo_tay)
+    var_hi = xp.minimum(var_hi_lip, s2 + vm) + vm
+    var_lo = xp.maximum(var_lo_lip, 0.0)
+    var_lo = xp.maximum(var_lo - vm, 0.0)
+    return var_lo, var_hi, xp.clip(var_c, 0.0, s2)
 
 
 def _concat_subbox_bounds(parts: list[_SubBoxBounds]) -> _SubBoxBounds:
@@ -383,15 +392,18 @@ def _concat_subbox_bounds(parts: list[_SubBoxBounds]) -> _SubBoxBounds:
     )
 
 
-def _variance_bounds(pre: _Prepared, c: np.ndarray, h: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """The variance part of _bound_subboxes on its own (the same operations in the same order)."""
+def _variance_bounds(pre: _Prepared, c: Any, h: Any, xp: Any = NUMPY) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The variance part of _bound_subboxes on its own (the same operations in the same order), as numpy
+    arrays; c, h and the arithmetic in ``xp`` (bounds/device.py)."""
     g = pre.gamma
-    ys = [pre.z_train[None, :, d] - c[:, d : d + 1] for d in range(c.shape[1])]
-    t0 = np.zeros((c.shape[0], pre.z_train.shape[0]))
+    z_train = xp.constants(pre).z_train
+    ys = [z_train[None, :, d] - c[:, d : d + 1] for d in range(c.shape[1])]
+    t0 = xp.zeros((c.shape[0], z_train.shape[0]))
     for yd in ys:
         t0 += yd * yd
     t0 *= g
-    e0 = np.exp(-t0)
-    r2 = np.sum(h * h, axis=1)
-    dk = np.sqrt(2.0 * pre.s2 * -np.expm1(-g * r2)) * (1.0 + 1e-12)
-    return _variance_taylor(pre, ys, e0, h, r2, dk)
+    e0 = xp.exp(-t0)
+    r2 = xp.sum(h * h, axis=1)
+    dk = xp.sqrt(2.0 * pre.s2 * -xp.expm1(-g * r2)) * (1.0 + 1e-12)
+    lo, hi, seen = _variance_taylor(pre, ys, e0, h, r2, dk, xp)
+    return xp.to_numpy(lo), xp.to_numpy(hi), xp.to_numpy(seen)

@@ -11,6 +11,7 @@ the result is mapped back to state-space units and rounded outward. All arithmet
 
 from __future__ import annotations
 
+from contextlib import AbstractContextManager, nullcontext
 from typing import Any
 
 import numpy as np
@@ -33,12 +34,21 @@ def _gp_box_bounds(
     keep_freed_memory_for_reuse()  # the temporaries below are reused millions of times (tuning.py)
     # BLAS stays on one thread: its products here are small (slice x m x m), and OpenBLAS's own threads
     # spin-wait between them, which measured 1.5-2.5x more CPU time than one thread.
-    with threadpool_limits(limits=1, user_api="blas"):
+    with threadpool_limits(limits=1, user_api="blas"), _torch_threads(bnb):
         if zlo.shape[1] == 1 and zlo.shape[0] >= 64 and bnb.grid_per_lengthscale > 0:
             grid = _bounds_1d_grid(pre, zlo[:, 0], zhi[:, 0], bnb)
             if grid is not None:
                 return grid
         return _branch_and_bound_boxes(pre, zlo, zhi, bnb)
+
+
+def _torch_threads(bnb: BranchAndBound) -> AbstractContextManager[None]:
+    """One torch thread while the enclosures run in torch on the CPU (as BLAS above); nothing otherwise."""
+    if bnb.torch_device is None:
+        return nullcontext()
+    from dkl2prism.bounds.device import cpu_threads, torch_device
+
+    return cpu_threads(torch_device(bnb.torch_device))
 
 
 def _state_dim(ap: ActionPosterior) -> int:

@@ -10,6 +10,10 @@ parent's linear relaxation evaluated on the child's box (:func:`relax_boxes`): a
 box is valid on every sub-box, so the intersection of two valid enclosures is one; the parent's lines
 alone would keep the slack of the parent's unstable ReLUs, which does not shrink with the child (Dubins
 S-DKL, x1 output on an eighth of a cell: 0.055 wide from the parent's lines, 0.020 fresh, 0.017 sampled).
+
+``device`` ([compute] device, bounds/device.py): where CROWN's products and the kernel enclosures run. It
+changes the bits of the results, not their soundness, so both keys include it when it is not "cpu" (and
+are unchanged on the CPU).
 """
 
 from __future__ import annotations
@@ -22,6 +26,7 @@ import numpy as np
 
 from dkl2prism.bounds.artifact import PosteriorBounds
 from dkl2prism.bounds.crown import LinearRelaxation
+from dkl2prism.bounds.device import log_placement
 from dkl2prism.report import ProgressCallback
 from dkl2prism.stage import ArrayStage, code_digest, stage_key
 
@@ -55,7 +60,7 @@ class NetworkRelaxations:
 
 def relax_boxes(model: Any, lo: np.ndarray, hi: np.ndarray, pieces: tuple[int, ...] | None = None,
                 parents: tuple[LinearRelaxation, ...] | None = None, parent: np.ndarray | None = None,
-                progress: ProgressCallback | None = None) -> tuple[LinearRelaxation, ...] | None:
+                progress: ProgressCallback | None = None, device: str = "cpu") -> tuple[LinearRelaxation, ...] | None:
     """CROWN relaxation of each action's network over the boxes [lo, hi] (None for the plain GP).
 
     ``pieces`` (the task's abstraction.relax_split; None = one box): each box's output box is also bounded
@@ -71,17 +76,17 @@ def relax_boxes(model: Any, lo: np.ndarray, hi: np.ndarray, pieces: tuple[int, .
     out = []
     for a, ap in enumerate(model.actions):
         if parents is None:
-            out.append(relax_network_split(ap.network, lo, hi, split))
+            out.append(relax_network_split(ap.network, lo, hi, split, device=device))
         else:
             assert parent is not None
-            out.append(child_relaxation(parents[a], ap.network, parent, lo, hi, pieces))
+            out.append(child_relaxation(parents[a], ap.network, parent, lo, hi, pieces, device))
         if progress is not None:
             progress(f"{a + 1}/{len(model.actions)} actions", a + 1, len(model.actions))
     return tuple(out)
 
 
 def child_relaxation(parent_relax: LinearRelaxation, network: Any, parent: np.ndarray, lo: np.ndarray,
-                     hi: np.ndarray, pieces: tuple[int, ...] | None = None) -> LinearRelaxation:
+                     hi: np.ndarray, pieces: tuple[int, ...] | None = None, device: str = "cpu") -> LinearRelaxation:
     """The relaxation of ``network`` on the child boxes [lo, hi] inside cells ``parent``: a fresh CROWN pass
     on the children (on ``pieces`` sub-boxes per dimension, as for a whole cell), its output box intersected
     with the parent's lines over the child (both hold: module docstring). CROWN on 18,400 children takes
@@ -92,20 +97,24 @@ def child_relaxation(parent_relax: LinearRelaxation, network: Any, parent: np.nd
     from dkl2prism.bounds.crown import relax_network_split
 
     split = (1,) * lo.shape[1] if pieces is None else tuple(pieces)
-    return parent_relax.on_boxes(parent, lo, hi).tightened_with(relax_network_split(network, lo, hi, split))
+    fresh = relax_network_split(network, lo, hi, split, device=device)
+    return parent_relax.on_boxes(parent, lo, hi).tightened_with(fresh)
 
 
 def posterior_on_boxes(model: Any, lo: np.ndarray, hi: np.ndarray,
                        relaxations: tuple[LinearRelaxation, ...] | None,
-                       progress: ProgressCallback | None = None) -> PosteriorBounds:
+                       progress: ProgressCallback | None = None, device: str = "cpu") -> PosteriorBounds:
     """Posterior mean and variance bounds of every action over the boxes [lo, hi], using each action's
-    relaxation of these boxes (or relaxing the network once itself where none is given)."""
+    relaxation of these boxes (or relaxing the network once itself where none is given); the kernel
+    enclosures in numpy on "cpu", in torch on another ``device``."""
+    from dkl2prism.bounds.branch_bound import BranchAndBound
     from dkl2prism.bounds.posterior import action_posterior_bounds
 
+    bnb = BranchAndBound(torch_device=None if device == "cpu" else device)
     parts = []
     for a, ap in enumerate(model.actions):
         r = None if relaxations is None else relaxations[a]
-        parts.append(action_posterior_bounds(ap, lo, hi, relaxation=r))
+        parts.append(action_posterior_bounds(ap, lo, hi, relaxation=r, bnb=bnb))
         if progress is not None:
             progress(f"{a + 1}/{len(model.actions)} actions", a + 1, len(model.actions))
     return PosteriorBounds.stack(parts)
@@ -115,6 +124,11 @@ def _new_cells(plan: RoundPlan) -> np.ndarray:
     return np.arange(plan.n_kept, plan.partition.n_cells)
 
 
+def _device_part(device: str) -> tuple[Any, ...]:
+    """The device's part of a stage key: nothing on the CPU (keys as before), else ("device", name)."""
+    return () if device == "cpu" else (("device", device),)
+
+
 @dataclass(frozen=True)
 class RelaxationInputs:
     model: Any
@@ -122,6 +136,7 @@ class RelaxationInputs:
     plan: RoundPlan
     previous: Round | None
     pieces: tuple[int, ...]
+    device: str = "cpu"  # [compute] device
 
 
 class RelaxationStage(ArrayStage):
@@ -135,7 +150,7 @@ class RelaxationStage(ArrayStage):
         P = i.plan.partition
         return stage_key(self.name, i.learn_key, P.lower, P.upper, i.plan.parent, i.plan.n_kept, list(i.pieces),
                          None if i.previous is None else i.previous.keys[self.name],
-                         code_digest("bounds/crown.py", "bounds/stage.py"))
+                         code_digest("bounds/crown.py", "bounds/stage.py"), *_device_part(i.device))
 
     def describe(self, i: RelaxationInputs) -> str:
         new = "" if i.plan.n_kept == 0 else " new"
@@ -144,8 +159,10 @@ class RelaxationStage(ArrayStage):
     def run(self, i: RelaxationInputs, progress: ProgressCallback) -> NetworkRelaxations:
         P, new = i.plan.partition, _new_cells(i.plan)
         prev = None if i.previous is None else i.previous.relaxations
+        log_placement(self.name, i.device)
         fresh = relax_boxes(i.model, P.lower[new], P.upper[new], i.pieces, parents=prev,
-                            parent=None if prev is None else i.plan.parent[new], progress=progress)
+                            parent=None if prev is None else i.plan.parent[new], progress=progress,
+                            device=i.device)
         if fresh is None or i.plan.n_kept == 0:
             return NetworkRelaxations(fresh)
         assert prev is not None
@@ -162,6 +179,7 @@ class PosteriorInputs:
     relaxations: NetworkRelaxations
     relaxation_key: str
     previous: Round | None
+    device: str = "cpu"  # [compute] device
 
 
 class PosteriorStage(ArrayStage):
@@ -173,7 +191,7 @@ class PosteriorStage(ArrayStage):
 
     def key(self, i: PosteriorInputs) -> str:
         return stage_key(self.name, i.relaxation_key, None if i.previous is None else i.previous.keys[self.name],
-                         code_digest("bounds", "learning/posterior.py"))
+                         code_digest("bounds", "learning/posterior.py"), *_device_part(i.device))
 
     def describe(self, i: PosteriorInputs) -> str:
         if i.plan.n_kept == 0:
@@ -194,7 +212,8 @@ class PosteriorStage(ArrayStage):
         rel = i.relaxations.per_action
         # the new cells' rows of this round's relaxations (every cell is new in the initial round)
         new_rel = rel if rel is None or i.plan.n_kept == 0 else tuple(r.rows(new) for r in rel)
-        fresh = posterior_on_boxes(i.model, P.lower[new], P.upper[new], new_rel, progress)
+        log_placement(self.name, i.device)
+        fresh = posterior_on_boxes(i.model, P.lower[new], P.upper[new], new_rel, progress, i.device)
         if i.plan.n_kept == 0:
             return fresh
         assert i.previous is not None
