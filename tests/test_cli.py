@@ -213,6 +213,19 @@ def test_compute_flags_set_the_compute_section(capsys: pytest.CaptureFixture[str
     run_rejected(capsys, tmp_path, TINY, r"--dask: compute\.scheduler must be", extra=("--dask", "lokal"))
 
 
+@pytest.mark.skipif(__import__("torch").cuda.is_available(), reason="a CUDA GPU is visible: device = 'cuda' runs")
+def test_cuda_without_a_gpu_is_refused_before_anything_is_written(capsys: pytest.CaptureFixture[str],
+                                                                 tmp_path: Path) -> None:
+    """compute.device = 'cuda' where torch sees no GPU: a ConfigError naming what was asked and what exists,
+    from the flag and from a task file, and no run directory."""
+    run_rejected(capsys, tmp_path, TINY, r"compute\.device = 'cuda' was asked, but torch\.cuda\.is_available\(\) "
+                 r"is False here \(torch .* (built without CUDA|sees no GPU)\); use device = 'cpu'",
+                 extra=("--device", "cuda"))
+    task = tmp_path / "cuda.toml"
+    task.write_text(TINY.read_text() + '\n[compute]\ndevice = "cuda"\n')
+    run_rejected(capsys, tmp_path, task, r"compute\.device = 'cuda' was asked")
+
+
 def test_out_is_a_foreign_directory(capsys: pytest.CaptureFixture[str], tmp_path: Path) -> None:
     out = tmp_path / "mine"
     out.mkdir()

@@ -135,7 +135,12 @@ def test_tightness_against_sampled_range() -> None:
     assert (pb.var_hi - pb.var_lo).mean() < 2.0 * (var.max(1) - var.min(1)).mean() + 1e-3
 
 
-def test_one_training_point_exact() -> None:
+# the kernel enclosures' backends: numpy (the default) and torch on the CPU (the path a GPU runs; device.py)
+BACKENDS = [pytest.param(None, id="numpy"), pytest.param("cpu", id="torch-cpu")]
+
+
+@pytest.mark.parametrize("torch_device", BACKENDS)
+def test_one_training_point_exact(torch_device: str | None) -> None:
     # mu(z) = a s2 exp(-(z - 0)^2 / (2 l^2)), a = y / (s2 + noise); on [-0.5, 1] the max is at 0 and the min
     # at 1; var(z) = s2 - k(z)^2 / (s2 + noise): min at 0, max at 1.
     s2, noise, l, y = 2.0, 0.5, 0.7, 1.5
@@ -153,7 +158,7 @@ def test_one_training_point_exact() -> None:
         1.0,
     )
     ap = ActionPosterior(None, (dp,))
-    deep = BranchAndBound(max_rounds=12, rel_tol=0.0, abs_tol=1e-4)
+    deep = BranchAndBound(max_rounds=12, rel_tol=0.0, abs_tol=1e-4, torch_device=torch_device)
     mlo, mhi, vlo, vhi = posterior_bounds(ap, 0, 0, np.array([[-0.5]]), np.array([[1.0]]), bnb=deep)
     a = y / (s2 + noise)
     k1 = s2 * np.exp(-1.0 / (2 * l * l))
@@ -161,7 +166,8 @@ def test_one_training_point_exact() -> None:
     assert mlo[0] <= exact[0] <= mlo[0] + 0.02 and mhi[0] - 0.02 <= exact[1] <= mhi[0]
     assert vlo[0] <= exact[2] <= vlo[0] + 0.02 and vhi[0] - 0.02 <= exact[3] <= vhi[0]
     # a point box: bounds collapse onto the value (up to the float margins)
-    mlo, mhi, vlo, vhi = posterior_bounds(ap, 0, 0, np.array([[0.0]]), np.array([[0.0]]))
+    mlo, mhi, vlo, vhi = posterior_bounds(ap, 0, 0, np.array([[0.0]]), np.array([[0.0]]),
+                                          bnb=BranchAndBound(torch_device=torch_device))
     assert mlo[0] <= a * s2 <= mhi[0] and mhi[0] - mlo[0] < 1e-8
     assert vlo[0] <= exact[2] <= vhi[0] and vhi[0] - vlo[0] < 1e-7
 
@@ -309,14 +315,23 @@ def test_calibration_floor_is_in_the_bounds(kind: str) -> None:
     assert np.all(pb.var_lo >= floors * (1 - 1e-12))
 
 
+@pytest.mark.parametrize("torch_device", BACKENDS)
 @pytest.mark.parametrize("kind", ["gp", "f-dkl"])
-def test_fast_sub_box_bounds_match_dense_reference_and_are_sound(kind: str) -> None:
-    """The (S, m)-per-coordinate sub-box bounds (the default path) equal the (S, m, p) reference form up to
-    rounding far inside the margins, and contain the standardised mean and variance at 1.2e5 sampled
-    points of random sub-boxes (both with and without the attained-value evaluation)."""
+def test_fast_sub_box_bounds_match_dense_reference_and_are_sound(kind: str, torch_device: str | None) -> None:
+    """The (S, m)-per-coordinate sub-box bounds (the default path; numpy, and torch on the CPU) equal the
+    (S, m, p) reference form up to rounding far inside the margins, and contain the standardised mean and
+    variance at 1.2e5 sampled points of random sub-boxes (both with and without the attained-value
+    evaluation)."""
     # the fast sub-box path and its dense reference, private to bounds/: compared with each other on purpose
-    from dkl2prism.bounds.enclosures import _bound_subboxes, _prepare
+    from dkl2prism.bounds.device import kernel_ops
+    from dkl2prism.bounds.enclosures import _bound_subboxes as _bound_subboxes_xp
+    from dkl2prism.bounds.enclosures import _prepare
     from dkl2prism.bounds.reference import _bound_subboxes_dense, _mean_at
+
+    xp = kernel_ops(torch_device)
+
+    def _bound_subboxes(pre, c, h, want_seen=True):  # the backend's form, numpy in and out
+        return _bound_subboxes_xp(pre, xp.asarray(c), xp.asarray(h), want_seen=want_seen, xp=xp)
 
     ap = make_action(kind, seed=21, m=200)
     rng = np.random.default_rng(22)
