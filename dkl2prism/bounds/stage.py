@@ -110,7 +110,11 @@ def posterior_on_boxes(model: Any, lo: np.ndarray, hi: np.ndarray,
     from dkl2prism.bounds.branch_bound import BranchAndBound
     from dkl2prism.bounds.posterior import action_posterior_bounds
 
-    bnb = BranchAndBound(torch_device=None if device == "cpu" else device)
+    # On a device: 8x the boxes per branch-and-bound chunk, and 8x the sub-boxes allowed per chunk (the same
+    # allowance per box), so that each round is one large kernel call rather than many small ones.
+    bnb = BranchAndBound() if device == "cpu" else BranchAndBound(chunk_boxes=8 * BranchAndBound.chunk_boxes,
+                                                                  max_subboxes=8 * BranchAndBound.max_subboxes,
+                                                                  torch_device=device)
     parts = []
     for a, ap in enumerate(model.actions):
         r = None if relaxations is None else relaxations[a]
@@ -150,7 +154,7 @@ class RelaxationStage(ArrayStage):
         P = i.plan.partition
         return stage_key(self.name, i.learn_key, P.lower, P.upper, i.plan.parent, i.plan.n_kept, list(i.pieces),
                          None if i.previous is None else i.previous.keys[self.name],
-                         code_digest("bounds/crown.py", "bounds/stage.py"), *_device_part(i.device))
+                         code_digest("bounds/crown.py", "bounds/device.py", "bounds/stage.py"), *_device_part(i.device))
 
     def describe(self, i: RelaxationInputs) -> str:
         new = "" if i.plan.n_kept == 0 else " new"
