@@ -173,11 +173,13 @@ class TorchOps:
         return np.asarray(x)
 
     def constants(self, pre: Any) -> _DeviceConstants:
-        """pre's arrays on the device, copied once per _Prepared (kept alive with it, at most 32)."""
+        """pre's arrays on the device, copied once per _Prepared. The last few are kept (with the _Prepared,
+        so that its id is not reused): each is used right after it is made, by one output dimension, and
+        holds three m x m float64 arrays on the CPU."""
         hit = self._constants.get(id(pre))
         if hit is not None and hit[0] is pre:
             return hit[1]
-        if len(self._constants) >= 32:
+        if len(self._constants) >= 4:
             self._constants.clear()
         consts = _DeviceConstants(self.asarray(pre.z_train), self.asarray(pre.alpha), self.asarray(pre.linv))
         self._constants[id(pre)] = (pre, consts)
