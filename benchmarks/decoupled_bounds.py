@@ -21,7 +21,11 @@ p̌ (1 for p̂). Soundness (why every iterate is a bound, argued for p̌; p̂ is
    [Π lo_d, Π hi_d] (the builder's interval), and mass on cells the row does not list goes to its
    ``truncated`` lump (value 0 for p̌: the joint nature can only do worse for the controller). Hence
    the joint robust value V^σ ≤ V_od^σ, and the run's certified p̌ ≤ V^σ ≤ V_od^σ.
-3. T_od^σ is monotone, so v_0 = p̌ ≤ V_od^σ gives T_od^k(v_0) ≤ V_od^σ for every k.
+3. T_od^σ is monotone, so v_0 = p̌ ≤ V_od^σ gives T_od^k(v_0) ≤ V_od^σ for every k. (``--from-trivial``
+   starts from 0 and 1 instead, and needs only 1 and monotonicity.)
+
+A measurement, not yet a certified engine: the sums of the recursive min are not rounded outward (errors of
+a few ulp), and step 2 leans on the builder's intervals being products of these very factors.
 
 Only for grid partitions (the initial round); the strategy is the run's (NO_ACTION states keep 0 / 1).
 
@@ -144,7 +148,7 @@ def bellman(P: Any, tables: Any, boxes: list[Any], states: np.ndarray, value: np
     return W
 
 
-def run(run_dir: Path, sweeps: int, tol: float) -> dict[str, Any]:
+def run(run_dir: Path, sweeps: int, tol: float, from_trivial: bool = False) -> dict[str, Any]:
     t0 = time.perf_counter()
     r = dkl2prism.load_run(run_dir)
     tables, task = r.tables, r.task
@@ -167,6 +171,8 @@ def run(run_dir: Path, sweeps: int, tol: float) -> dict[str, Any]:
     results = {}
     for upper in (False, True):
         start = tables.p_hi if upper else tables.p_lo
+        if from_trivial:  # 0 (1 for p̂): every iterate is then a bound by monotonicity alone (step 3 not needed)
+            start = np.full_like(start, np.nan)
         v = np.where(np.isnan(start), 1.0 if upper else 0.0, start).reshape(-1).copy()
         v.reshape(P.n_cells, n_dfa)[:, acc] = 1.0
         v.reshape(P.n_cells, n_dfa)[:, rej] = 0.0
@@ -197,7 +203,7 @@ def run(run_dir: Path, sweeps: int, tol: float) -> dict[str, Any]:
         return {"q_yes": float(vol[yes].sum() / total), "q_no": float(vol[no].sum() / total),
                 "q_maybe": float(vol[~yes & ~no].sum() / total)}
 
-    return {"run": str(run_dir), "cells": int(P.n_cells), "joint": shares(old_lo, old_hi),
+    return {"run": str(run_dir), "cells": int(P.n_cells), "from_trivial": from_trivial, "joint": shares(old_lo, old_hi),
             "decoupled": shares(new_lo, new_hi),
             "sweeps_lo": results["p_lo"][1], "last_change_lo": results["p_lo"][2],
             "sweeps_hi": results["p_hi"][1], "last_change_hi": results["p_hi"][2],
@@ -213,10 +219,11 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--sweeps", type=int, default=300)
     ap.add_argument("--tol", type=float, default=1e-9)
     ap.add_argument("--json", type=Path)
+    ap.add_argument("--from-trivial", action="store_true", help="iterate from 0 (p̌) and 1 (p̂), not the run's bounds")
     args = ap.parse_args(argv)
     out = []
     for d in args.run_dirs:
-        r = run(d, args.sweeps, args.tol)
+        r = run(d, args.sweeps, args.tol, args.from_trivial)
         j, o = r["joint"], r["decoupled"]
         print(f"{d}: {r['cells']} cells; joint IMDP Q^yes/Q^no/Q^? {100 * j['q_yes']:.2f} / {100 * j['q_no']:.2f} / "
               f"{100 * j['q_maybe']:.2f} %; decoupled {100 * o['q_yes']:.2f} / {100 * o['q_no']:.2f} / "

@@ -27,7 +27,9 @@ ROOT = Path(__file__).resolve().parents[1]
 EXPERIMENTS = {
     # name: (spec, model kind, refinements, refine count[, synthesis.no_guarantee_action])
     "sys2d-f-dkl": ("sys2d_phi2", "f-dkl", 2, 200),
-    "sys2d-s-dkl": ("sys2d_phi2", "s-dkl", 2, 200),
+    # issue 15: more, smaller rounds at about the same final size (1,673 states vs 1,123 after 2 × 200)
+    "sys2d-s-dkl": ("sys2d_phi2", "s-dkl", 6, 150),
+    "sys2d-s-dkl-2x200": ("sys2d_phi2", "s-dkl", 2, 200),
     "dubins-gp": ("dubins_phi1", "gp", 2, 10_000),
     "dubins-f-dkl": ("dubins_phi1", "f-dkl", 2, 10_000),
     "dubins-s-dkl": ("dubins_phi1", "s-dkl", 2, 9_200),
