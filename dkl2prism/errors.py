@@ -37,5 +37,9 @@ class RunDirError(Dkl2PrismError):
     """A directory is not a (complete, compatible) dkl2prism run directory."""
 
 
+class ComputeError(Dkl2PrismError):
+    """The Dask cluster of [compute] is unreachable, or lost a stage's chunk (its workers kept dying)."""
+
+
 class CalibrationWarning(UserWarning):
     """The learned model's held-out 2-sigma coverage is below the required level."""

@@ -74,10 +74,11 @@ class Round:
 
 
 def solve_round(task: Task, ctx: StageContext, model: Any, learn_key: str, dfa: Any, plan: RoundPlan,
-                previous: Round | None, index: int, on_imdp: Any = None) -> Round:
+                previous: Round | None, index: int, on_imdp: Any = None, executor: Any = None) -> Round:
     """Relaxation, posterior bounds, transitions and synthesis of the round ``plan`` (module docstring).
     ``on_imdp(imdp)``, if given, is called once the IMDP exists (the runner starts writing its files
-    there, while synthesis runs)."""
+    there, while synthesis runs). ``executor`` (compute/executor.py; this process if None) runs the three
+    bounding stages' chunks; it enters no key, the results being bit-identical."""
     from dkl2prism.abstraction.stage import TransitionsInputs, TransitionsStage
     from dkl2prism.bounds.stage import (
         NetworkRelaxations,
@@ -96,15 +97,18 @@ def solve_round(task: Task, ctx: StageContext, model: Any, learn_key: str, dfa: 
         keys[st.name] = st.key(inputs)  # the next stage's (and round's) keys are built on it
         return run_stage(st, inputs, ctx, keys[st.name])
 
+    from dkl2prism.compute import SERIAL
+
+    ex = executor or SERIAL
     pieces = task.abstraction.relax_pieces(plan.partition.dim)
-    relax_inputs = RelaxationInputs(model, learn_key, plan, previous, pieces)
+    relax_inputs = RelaxationInputs(model, learn_key, plan, previous, pieces, ex)
     if all(ap.network is None for ap in model.actions):  # the plain GP: no network to relax
         keys["relaxation"], relaxations = RelaxationStage().key(relax_inputs), NetworkRelaxations(None)
         ctx.seconds["relaxation"] = 0.0
     else:
         relaxations = stage(RelaxationStage(), relax_inputs)
-    bounds = stage(PosteriorStage(), PosteriorInputs(model, plan, relaxations, keys["relaxation"], previous))
-    imdp = stage(TransitionsStage(), TransitionsInputs(task, plan, bounds, previous))
+    bounds = stage(PosteriorStage(), PosteriorInputs(model, plan, relaxations, keys["relaxation"], previous, ex))
+    imdp = stage(TransitionsStage(), TransitionsInputs(task, plan, bounds, previous, ex))
     ctx.reporter.debug(f"IMDP: {imdp.n_states} states, {imdp.n_rows} rows, {imdp.n_transitions} transitions")
     if on_imdp is not None:
         on_imdp(imdp)

@@ -92,13 +92,12 @@ def _refuse_unbuilt_compute(task: Task) -> None:
     """[compute] settings whose path is not built yet: refused, never run silently in one process on the CPU."""
     from dkl2prism.errors import ConfigError
 
-    if task.compute.uses_dask:
-        raise ConfigError(f"compute.scheduler = {task.compute.scheduler!r}: the Dask path is not built yet")
     if task.compute.device != "cpu":
         raise ConfigError(f"compute.device = {task.compute.device!r}: only 'cpu' is built yet")
 
 
 def _run_in(task: Task, out: Path, rep: Reporter, plots: bool) -> Run:
+    from dkl2prism.compute import open_executor
     from dkl2prism.export.background import BackgroundExport
     from dkl2prism.io.atomic import atomic_write_text, write_json
     from dkl2prism.io.rundir import RunDir
@@ -130,7 +129,10 @@ def _run_in(task: Task, out: Path, rep: Reporter, plots: bool) -> Run:
     rep.info(f"  partition: {partition.n_cells} cells, grid {partition.grid_shape.tolist()}")
     export = BackgroundExport(out, rep)
     try:
-        rounds = _all_rounds(task, ctx, model, learn_key, dfa, partition, export)
+        # the executor of [compute] lives for all rounds: a local cluster starts once, the model is shipped
+        # to its workers once; it is closed when the rounds end, also on error
+        with open_executor(task.compute) as executor:
+            rounds = _all_rounds(task, ctx, model, learn_key, dfa, partition, export, executor)
     except BaseException:
         export.stop()  # an interrupted run must not go on writing files after we exit
         raise
@@ -157,7 +159,7 @@ def _run_in(task: Task, out: Path, rep: Reporter, plots: bool) -> Run:
 
 
 def _all_rounds(task: Task, ctx: Any, model: Any, learn_key: str, dfa: Any, partition: Any,
-                export: Any) -> list[Any]:
+                export: Any, executor: Any = None) -> list[Any]:
     """The initial round, then each refinement round from the plan the previous round's refinement gives;
     the last round's IMDP files are written in the background while its synthesis runs."""
     from dkl2prism.refinement import ChildModel, refine_partition
@@ -177,7 +179,8 @@ def _all_rounds(task: Task, ctx: Any, model: Any, learn_key: str, dfa: Any, part
                 ctx.reporter.info("  no undecided cell left to refine: stopping refinement early")
                 break
         on_imdp = export.start if k == cfg.rounds else None
-        rounds.append(solve_round(task, ctx, model, learn_key, dfa, plan, rounds[-1] if rounds else None, k, on_imdp))
+        rounds.append(solve_round(task, ctx, model, learn_key, dfa, plan, rounds[-1] if rounds else None, k, on_imdp,
+                                  executor))
     return rounds
 
 

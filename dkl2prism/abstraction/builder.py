@@ -70,6 +70,7 @@ from dkl2prism.bounds.transitions import (
     complement_product_bounds,
     outside_terms,
 )
+from dkl2prism.compute import SERIAL, Executor, chunk_ranges
 from dkl2prism.errors import ImdpError
 from dkl2prism.imdp import IMDP, SINK_ACTION
 from dkl2prism.imdp.rounding import room_below_one
@@ -275,15 +276,21 @@ def build_rows(
     noise_var: np.ndarray,
     truncation: float = 1e-9,
     progress: Progress | None = None,
+    executor: Executor | None = None,
 ) -> RowBlock:
     """Interval rows of the given cells (all cells if None) against every cell of ``partition``.
 
     bounds: arrays (n_actions, len(cells), n), the bounds of the posterior mean and posterior variance
     of f(x, a) over each of those cells; noise_var (n,) the system noise (total variance = posterior
     + noise). ``progress`` receives a line "transition rows done/total (p %)" and done, total after each chunk.
+
+    The cells are cut into fixed chunks (compute/executor.py: chunk_ranges), each computed by
+    :func:`_rows_of_cells` through ``executor`` (this process by default, or Dask workers: the same bits).
+    The driver copies each chunk's rows into arrays that grow in place (:class:`_Growing`) and drops the
+    chunk, so its peak is the rows plus one chunk.
     """
     t0 = time.perf_counter()
-    N, n = partition.n_cells, partition.dim
+    N = partition.n_cells
     cell_ids = (
         np.arange(N, dtype=np.int64) if cells is None else np.asarray(cells, dtype=np.int64).reshape(-1)
     )
@@ -291,22 +298,80 @@ def build_rows(
         raise ImdpError(f"cells must be ascending distinct indices in 0..{N - 1}")
     noise = np.asarray(noise_var, dtype=np.float64).reshape(-1)
     _check_inputs(partition, bounds, noise, cell_ids.size, float(truncation))
-    mean_lo, mean_hi, var_lo, var_hi = bounds.mean_lo, bounds.mean_hi, bounds.var_lo, bounds.var_hi
-    A = mean_lo.shape[0]
+    A = bounds.shape[0]
     C = cell_ids.size
-    index = _grid_index(partition)
+    R = C * A
+    shared = _RowsShared(_grid_index(partition), N, noise, float(truncation), R)
+    ranges = chunk_ranges(C)
+    chunks = ((s * A, bounds.take(slice(s, e))) for s, e in ranges)  # built as they are sent
+    counts, col, lo, hi, lump_hi = (_Growing(np.int64), _Growing(np.int64), _Growing(np.float64),
+                                    _Growing(np.float64), _Growing(np.float64))
+    n_candidates = 0
+    n_dropped = 0
+    for (_, e), piece in zip(ranges, (executor or SERIAL).map(_rows_of_cells, chunks, shared)):
+        arrays, n_cand, n_drop = piece
+        for out, arr in zip((counts, col, lo, hi, lump_hi), arrays):
+            out.append(arr)
+        del piece, arrays
+        n_candidates += n_cand
+        n_dropped += n_drop
+        if col.size > MAX_TRANSITIONS:
+            _too_many_transitions(col.size, e * A, R, _rows(bounds.mean_hi[:, :e] - bounds.mean_lo[:, :e]),
+                                  shared.index.step)
+        if progress is not None:
+            progress(f"transition rows {e * A}/{R} ({100.0 * e * A / max(R, 1):.0f} %)", e * A, R)
+    row_ptr = np.concatenate([[0], np.cumsum(counts.array())]).astype(np.int64)
+    return RowBlock(
+        cells=cell_ids,
+        n_actions=A,
+        n_cells=N,
+        row_ptr=row_ptr,
+        col=col.array(),
+        lo=lo.array(),
+        hi=hi.array(),
+        lump_hi=lump_hi.array(),
+        bounds=bounds,
+        noise_var=noise,
+        truncation=float(truncation),
+        n_candidates=n_candidates,
+        n_dropped=n_dropped,
+        seconds=time.perf_counter() - t0,
+    )
 
-    # rows in (cell, action) order: row i·A + a
-    def rows_of(arr: np.ndarray) -> np.ndarray:
-        return np.ascontiguousarray(arr.transpose(1, 0, 2).reshape(C * A, n))
 
-    m_lo, m_hi = rows_of(mean_lo), rows_of(mean_hi)
+@dataclass(frozen=True)
+class _RowsShared:
+    """What every chunk of :func:`build_rows` needs: the partition's index, its size, noise, truncation and
+    the number of rows of the whole call (for the error message of a chunk over MAX_TRANSITIONS)."""
+
+    index: _GridIndex
+    n_cells: int
+    noise: np.ndarray
+    truncation: float
+    n_rows: int
+
+
+def _rows(arr: np.ndarray) -> np.ndarray:
+    """(A, C, n) bounds → (C·A, n) in row order (cell, action): row i·A + a."""
+    A, C, n = arr.shape
+    return np.ascontiguousarray(arr.transpose(1, 0, 2).reshape(C * A, n))
+
+
+def _rows_of_cells(
+    shared: _RowsShared, chunk: tuple[int, PosteriorBounds]
+) -> tuple[tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray], int, int]:
+    """The rows of one chunk of cells (the executor's task): (counts, col, lo, hi, lump_hi) per row in
+    (cell, action) order, the candidates evaluated and the successors dropped. ``chunk``: the index of its
+    first row in the whole call, and the chunk's posterior bounds."""
+    first_row, bounds = chunk
+    index, N, noise, truncation = shared.index, shared.n_cells, shared.noise, shared.truncation
+    n = noise.shape[0]
+    m_lo, m_hi = _rows(bounds.mean_lo), _rows(bounds.mean_hi)
     # s² = posterior variance + noise variance (variances add); sqrt rounding is inside ARG_REL.
-    s_lo, s_hi = np.sqrt(rows_of(var_lo) + noise), np.sqrt(rows_of(var_hi) + noise)
-    k = _reach_factor(float(truncation), n)
+    s_lo, s_hi = np.sqrt(_rows(bounds.var_lo) + noise), np.sqrt(_rows(bounds.var_hi) + noise)
+    k = _reach_factor(truncation, n)
     g0, g1 = _reach_ranges(index, m_lo - k * s_hi, m_hi + k * s_hi)
 
-    R = C * A
     out_lo, out_hi = _outside_bounds(index, m_lo, m_hi, s_lo, s_hi)
     unlisted_hi = _unlisted_bound(index, g0, g1, m_lo, m_hi, s_lo, s_hi)
 
@@ -317,7 +382,7 @@ def build_rows(
     n_candidates = 0
     n_dropped = 0
     n_kept = 0
-    for r0, r1 in zip(row_edges[:-1], row_edges[1:]):  # loop over chunks of rows, not over cells
+    for r0, r1 in zip(row_edges[:-1], row_edges[1:]):  # loop over sub-chunks of rows, not over cells
         sl = slice(int(r0), int(r1))
         piece, n_cand, n_drop = _rows_chunk(
             index,
@@ -331,40 +396,45 @@ def build_rows(
             out_lo[sl],
             out_hi[sl],
             unlisted_hi[sl],
-            float(truncation),
+            truncation,
         )
         for part, arr in zip(parts, piece):
             part.append(arr)
         n_candidates += n_cand
         n_dropped += n_drop
         n_kept += int(piece[1].shape[0])
-        if n_kept > MAX_TRANSITIONS:
-            _too_many_transitions(n_kept, int(r1), R, m_hi - m_lo, index.step)
-        if progress is not None:
-            progress(f"transition rows {int(r1)}/{R} ({100.0 * int(r1) / max(R, 1):.0f} %)", int(r1), R)
+        if n_kept > MAX_TRANSITIONS:  # this chunk alone: stop before it exhausts a worker's memory
+            _too_many_transitions(n_kept, first_row + int(r1), shared.n_rows, m_hi[:int(r1)] - m_lo[:int(r1)],
+                                  index.step)
     if parts[0]:
-        counts, col, lo, hi, lump_hi = (_join_and_clear(part) for part in parts)
+        arrays = tuple(_join_and_clear(part) for part in parts)
     else:
-        counts = np.zeros(0, dtype=np.int64)
-        col = np.zeros(0, dtype=np.int64)
-        lo = hi = lump_hi = np.zeros(0)
-    row_ptr = np.concatenate([[0], np.cumsum(counts)]).astype(np.int64)
-    return RowBlock(
-        cells=cell_ids,
-        n_actions=A,
-        n_cells=N,
-        row_ptr=row_ptr,
-        col=col,
-        lo=lo,
-        hi=hi,
-        lump_hi=lump_hi,
-        bounds=bounds,
-        noise_var=noise,
-        truncation=float(truncation),
-        n_candidates=n_candidates,
-        n_dropped=n_dropped,
-        seconds=time.perf_counter() - t0,
-    )
+        arrays = (np.zeros(0, dtype=np.int64), np.zeros(0, dtype=np.int64), np.zeros(0), np.zeros(0), np.zeros(0))
+    return (arrays[0], arrays[1], arrays[2], arrays[3], arrays[4]), n_candidates, n_dropped
+
+
+class _Growing:
+    """A 1-D array that chunks are appended to, grown in place by ``ndarray.resize``: glibc's realloc moves a
+    large (mmap-ed) block by remapping its pages, not by copying them, so the gathered rows never exist
+    twice (a join of the chunks at the end would hold every chunk and the result at once). Where realloc
+    copies (small blocks, other C libraries), growing by at least an eighth keeps the copies linear."""
+
+    def __init__(self, dtype: type) -> None:
+        self._a: np.ndarray = np.zeros(0, dtype=dtype)
+        self.size = 0
+
+    def append(self, x: np.ndarray) -> None:
+        end = self.size + x.shape[0]
+        if end > self._a.shape[0]:
+            self._a.resize(max(end, self._a.shape[0] + self._a.shape[0] // 8), refcheck=False)
+        self._a[self.size:end] = x
+        self.size = end
+
+    def array(self) -> np.ndarray:
+        """The appended items: the array itself, trimmed (it owns its data, so :func:`assemble_imdp` can
+        grow it once more for the special states' rows)."""
+        self._a.resize(self.size, refcheck=False)
+        return self._a
 
 
 def _too_many_transitions(n_kept: int, rows_done: int, n_rows: int, mean_width: np.ndarray, step: np.ndarray) -> None:
@@ -760,6 +830,7 @@ def rebuild_after_split(
     truncation: float = 1e-9,
     progress: Progress | None = None,
     min_reuse_share: float = 0.0,
+    executor: Executor | None = None,
 ) -> RowBlock:
     """Rows of a refined partition, reusing the old rows where that is exact.
 
@@ -843,7 +914,8 @@ def rebuild_after_split(
             )
         )
     if recompute.size:
-        blocks.append(build_rows(partition, recompute, bounds.take(recompute), noise_var, truncation, progress))
+        blocks.append(build_rows(partition, recompute, bounds.take(recompute), noise_var, truncation, progress,
+                                 executor))
     return merge_blocks(blocks)
 
 
@@ -885,9 +957,12 @@ def rows_of_imdp(imdp: IMDP, bounds: PosteriorBounds, noise_var: np.ndarray, tru
 
 
 def assemble_imdp(
-    partition: Partition, block: RowBlock, action_names: Sequence[str], check: bool = True
+    partition: Partition, block: RowBlock, action_names: Sequence[str], check: bool = True, consume: bool = False
 ) -> IMDP:
-    """The IMDP of a block holding the rows of every cell; adds the absorbing special states."""
+    """The IMDP of a block holding the rows of every cell; adds the absorbing special states.
+
+    ``consume``: the block's entry arrays become the IMDP's, grown in place by the two special rows (no
+    second copy of the transitions); the block must not be used afterwards."""
     N, A = partition.n_cells, block.n_actions
     if block.n_cells != N or not np.array_equal(block.cells, np.arange(N)):
         raise ImdpError(
@@ -900,9 +975,9 @@ def assemble_imdp(
     row_action = np.concatenate([np.tile(np.arange(A), N), [SINK_ACTION, SINK_ACTION]]).astype(np.int64)
     E = block.n_transitions
     row_ptr = np.concatenate([block.row_ptr, [E + 1, E + 2]]).astype(np.int64)
-    col = np.concatenate([block.col, [N, N + 1]])
-    lo = np.concatenate([block.lo, [1.0, 1.0]])
-    hi = np.concatenate([block.hi, [1.0, 1.0]])
+    col = _appended(block.col, [N, N + 1], consume)
+    lo = _appended(block.lo, [1.0, 1.0], consume)
+    hi = _appended(block.hi, [1.0, 1.0], consume)
     labels = tuple(
         np.flatnonzero(partition.label == p).astype(np.int64) for p in range(len(partition.propositions))
     )
@@ -925,6 +1000,16 @@ def assemble_imdp(
     )
 
 
+def _appended(arr: np.ndarray, tail: list[float], in_place: bool) -> np.ndarray:
+    """``arr`` followed by ``tail``: grown in place where allowed and ``arr`` owns its data (see _Growing)."""
+    if not (in_place and arr.flags.owndata and arr.flags.c_contiguous):
+        return np.concatenate([arr, tail])
+    n = arr.shape[0]
+    arr.resize(n + len(tail), refcheck=False)
+    arr[n:] = tail
+    return arr
+
+
 @dataclass(frozen=True)
 class Abstraction:
     """The IMDP with the rows it came from (for a later :func:`rebuild_after_split`) and a report."""
@@ -941,6 +1026,7 @@ def build_abstraction(
     action_names: Sequence[str],
     truncation: float = 1e-9,
     progress: Progress | None = None,
+    executor: Executor | None = None,
 ) -> Abstraction:
     """The IMDP abstraction of the learned model over ``partition`` (see the module docstring), with the rows
     it came from and an :class:`AbstractionReport` (transitions, time).
@@ -949,7 +1035,7 @@ def build_abstraction(
     f(x, a) over each cell; noise_var (n,) the noise variances.
     """
     t0 = time.perf_counter()
-    block = build_rows(partition, None, bounds, noise_var, truncation, progress)
+    block = build_rows(partition, None, bounds, noise_var, truncation, progress, executor)
     imdp = assemble_imdp(partition, block, action_names)
     report = AbstractionReport.of(block, imdp.n_states)
     report = dataclasses.replace(report, seconds=time.perf_counter() - t0)  # rows + assembly + checks

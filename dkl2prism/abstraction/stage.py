@@ -12,6 +12,7 @@ import dataclasses
 from dataclasses import dataclass
 from typing import TYPE_CHECKING
 
+from dkl2prism.compute import SERIAL, Executor
 from dkl2prism.config import Task
 from dkl2prism.errors import ImdpError
 from dkl2prism.imdp import IMDP
@@ -27,16 +28,17 @@ REUSE_MIN_SHARE = 0.5  # reuse a refined round's rows only when they hold half t
 
 
 def abstract(task: Task, partition: Partition, cb: PosteriorBounds,
-             progress: ProgressCallback | None = None) -> IMDP:
-    """The IMDP of the partition from its cells' posterior bounds, every row computed."""
-    from dkl2prism.abstraction import build_abstraction
+             progress: ProgressCallback | None = None, executor: Executor = SERIAL) -> IMDP:
+    """The IMDP of the partition from its cells' posterior bounds, every row computed (in chunks through
+    ``executor``). The rows become the IMDP's arrays (assemble_imdp's consume): the transitions exist once."""
+    from dkl2prism.abstraction import assemble_imdp, build_rows
 
-    return build_abstraction(partition, cb, task.system.noise_var, task.system.action_names,
-                             truncation=task.abstraction.truncation, progress=progress).imdp
+    block = build_rows(partition, None, cb, task.system.noise_var, task.abstraction.truncation, progress, executor)
+    return assemble_imdp(partition, block, task.system.action_names, consume=True)
 
 
 def abstract_refined(task: Task, plan: RoundPlan, cb: PosteriorBounds, previous: Round,
-                     progress: ProgressCallback | None = None) -> IMDP:
+                     progress: ProgressCallback | None = None, executor: Executor = SERIAL) -> IMDP:
     """The IMDP of a refined partition, reusing the previous round's rows where valid (module docstring)."""
     from dkl2prism.abstraction import assemble_imdp, rebuild_after_split, rows_of_imdp
     from dkl2prism.abstraction.builder import MAX_TRANSITIONS
@@ -44,14 +46,14 @@ def abstract_refined(task: Task, plan: RoundPlan, cb: PosteriorBounds, previous:
     noise, truncation = task.system.noise_var, task.abstraction.truncation
     old = rows_of_imdp(previous.imdp, previous.cell_bounds, noise, truncation)
     block = rebuild_after_split(old, plan.partition, plan.parent, cb, noise, truncation, progress,
-                                min_reuse_share=REUSE_MIN_SHARE)
+                                min_reuse_share=REUSE_MIN_SHARE, executor=executor)
     del old
     if block.n_transitions > MAX_TRANSITIONS:
         raise ImdpError(
             f"the refined abstraction has {block.n_transitions:,} transitions, more than {MAX_TRANSITIONS:,} "
             "(about 16 GB for the product and Storm); refine fewer cells per round (--refine-count)"
         )
-    return assemble_imdp(plan.partition, block, task.system.action_names)
+    return assemble_imdp(plan.partition, block, task.system.action_names, consume=True)
 
 
 @dataclass(frozen=True)
@@ -60,6 +62,7 @@ class TransitionsInputs:
     plan: RoundPlan
     bounds: PosteriorBounds
     previous: Round | None
+    executor: Executor = SERIAL  # where the row chunks run; not part of the key (the results are identical)
 
 
 class TransitionsStage(ArrayStage):
@@ -87,8 +90,8 @@ class TransitionsStage(ArrayStage):
 
     def run(self, i: TransitionsInputs, progress: ProgressCallback) -> IMDP:
         if i.previous is None:
-            return abstract(i.task, i.plan.partition, i.bounds, progress)
-        return abstract_refined(i.task, i.plan, i.bounds, i.previous, progress)
+            return abstract(i.task, i.plan.partition, i.bounds, progress, i.executor)
+        return abstract_refined(i.task, i.plan, i.bounds, i.previous, progress, i.executor)
 
 
 __all__ = ["REUSE_MIN_SHARE", "TransitionsInputs", "TransitionsStage", "abstract", "abstract_refined"]

@@ -10,6 +10,11 @@ parent's linear relaxation evaluated on the child's box (:func:`relax_boxes`): a
 box is valid on every sub-box, so the intersection of two valid enclosures is one; the parent's lines
 alone would keep the slack of the parent's unstable ReLUs, which does not shrink with the child (Dubins
 S-DKL, x1 output on an eighth of a cell: 0.055 wide from the parent's lines, 0.020 fresh, 0.017 sampled).
+
+Both stages bound the new cells in fixed chunks (compute/executor.py: chunk_ranges) through the round's
+executor, in this process or on Dask workers: the same function on the same chunk, so the same bits. A
+chunk carries its boxes and, in a refined round, its children's parents' relaxation rows (renumbered
+0..c−1), so that a worker needs nothing but the model (shipped once) and its chunk.
 """
 
 from __future__ import annotations
@@ -22,6 +27,7 @@ import numpy as np
 
 from dkl2prism.bounds.artifact import PosteriorBounds
 from dkl2prism.bounds.crown import LinearRelaxation
+from dkl2prism.compute import SERIAL, Executor, chunk_ranges
 from dkl2prism.report import ProgressCallback
 from dkl2prism.stage import ArrayStage, code_digest, stage_key
 
@@ -115,6 +121,22 @@ def _new_cells(plan: RoundPlan) -> np.ndarray:
     return np.arange(plan.n_kept, plan.partition.n_cells)
 
 
+def _relax_chunk(model: Any, chunk: tuple[Any, ...]) -> tuple[LinearRelaxation, ...] | None:
+    """The relaxation of one chunk of boxes (the executor's task; ``parents`` rows are the chunk's own)."""
+    lo, hi, pieces, parents = chunk
+    return relax_boxes(model, lo, hi, pieces, parents=parents,
+                       parent=None if parents is None else np.arange(lo.shape[0]))
+
+
+def _posterior_chunk(model: Any, chunk: tuple[Any, ...]) -> PosteriorBounds:
+    lo, hi, relaxations = chunk
+    return posterior_on_boxes(model, lo, hi, relaxations)
+
+
+def _chunk_progress(progress: ProgressCallback, done: int, total: int) -> None:
+    progress(f"cells {done}/{total} ({100.0 * done / max(total, 1):.0f} %)", done, total)
+
+
 @dataclass(frozen=True)
 class RelaxationInputs:
     model: Any
@@ -122,6 +144,7 @@ class RelaxationInputs:
     plan: RoundPlan
     previous: Round | None
     pieces: tuple[int, ...]
+    executor: Executor = SERIAL  # where the chunks run; not part of the key (the results are identical)
 
 
 class RelaxationStage(ArrayStage):
@@ -144,9 +167,22 @@ class RelaxationStage(ArrayStage):
     def run(self, i: RelaxationInputs, progress: ProgressCallback) -> NetworkRelaxations:
         P, new = i.plan.partition, _new_cells(i.plan)
         prev = None if i.previous is None else i.previous.relaxations
-        fresh = relax_boxes(i.model, P.lower[new], P.upper[new], i.pieces, parents=prev,
-                            parent=None if prev is None else i.plan.parent[new], progress=progress)
-        if fresh is None or i.plan.n_kept == 0:
+        if all(ap.network is None for ap in i.model.actions):
+            return NetworkRelaxations(None)
+
+        def chunks() -> Any:  # built as they are sent (a refined round's parent rows stay one chunk's)
+            for s, e in chunk_ranges(new.size):
+                c = new[s:e]
+                parents = None if prev is None else tuple(r.rows(i.plan.parent[c]) for r in prev)
+                yield P.lower[c], P.upper[c], i.pieces, parents
+
+        parts = []
+        for part in i.executor.map(_relax_chunk, chunks(), i.model):
+            parts.append(part)
+            _chunk_progress(progress, sum(p[0].n_boxes for p in parts), new.size)
+        fresh = tuple(LinearRelaxation.concat(per_action) for per_action in zip(*parts))
+        del parts
+        if i.plan.n_kept == 0:
             return NetworkRelaxations(fresh)
         assert prev is not None
         # kept cells are their own parents: their relaxation is the parent's, restricted to itself
@@ -162,6 +198,7 @@ class PosteriorInputs:
     relaxations: NetworkRelaxations
     relaxation_key: str
     previous: Round | None
+    executor: Executor = SERIAL  # not part of the key (the results are identical)
 
 
 class PosteriorStage(ArrayStage):
@@ -191,10 +228,18 @@ class PosteriorStage(ArrayStage):
 
     def run(self, i: PosteriorInputs, progress: ProgressCallback) -> PosteriorBounds:
         P, new = i.plan.partition, _new_cells(i.plan)
-        rel = i.relaxations.per_action
-        # the new cells' rows of this round's relaxations (every cell is new in the initial round)
-        new_rel = rel if rel is None or i.plan.n_kept == 0 else tuple(r.rows(new) for r in rel)
-        fresh = posterior_on_boxes(i.model, P.lower[new], P.upper[new], new_rel, progress)
+        rel = i.relaxations.per_action  # each chunk takes its new cells' rows of them
+        def chunks() -> Any:
+            for s, e in chunk_ranges(new.size):
+                c = new[s:e]
+                yield P.lower[c], P.upper[c], None if rel is None else tuple(r.rows(c) for r in rel)
+
+        parts: list[PosteriorBounds] = []
+        for part in i.executor.map(_posterior_chunk, chunks(), i.model):
+            parts.append(part)
+            _chunk_progress(progress, sum(p.n_cells for p in parts), new.size)
+        fresh = PosteriorBounds.concat(parts) if len(parts) > 1 else parts[0]
+        del parts
         if i.plan.n_kept == 0:
             return fresh
         assert i.previous is not None
