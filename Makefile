@@ -13,7 +13,7 @@ $(STAMP): pyproject.toml
 	@test -x $(PY) || python3 -m venv .venv
 	$(PIP) install -q --upgrade pip >/dev/null 2>&1 || true
 	$(PIP) install -q torch==2.13.0
-	$(PIP) install -q -e ".[test,crosscheck]"
+	$(PIP) install -q -e ".[test,crosscheck,dask]"
 	@touch $(STAMP)
 
 setup: $(STAMP)

@@ -79,7 +79,8 @@ class DaskExecutor:
         self.window = window or 2 * self.workers
         self._scattered: dict[int, tuple[Any, Any]] = {}  # id(obj) → (obj, future): keeps obj alive
 
-    def _shared(self, obj: Any) -> Any:
+    def share(self, obj: Any) -> Any:
+        """The future of ``obj`` scattered to every worker (once per object: later calls reuse it)."""
         hit = self._scattered.get(id(obj))
         if hit is None or hit[0] is not obj:
             hit = (obj, self.client.scatter(obj, broadcast=True, hash=False))
@@ -88,8 +89,9 @@ class DaskExecutor:
 
     def map(self, fn: Callable[[Any, Any], Any], chunks: Iterable[Any], shared: Any) -> Iterator[Any]:
         from distributed import KilledWorker
+        from distributed.client import FutureCancelledError
 
-        shared_future = self._shared(shared)
+        shared_future = self.share(shared)
         pending: collections.deque[Any] = collections.deque()
         try:
             for chunk in chunks:
@@ -98,9 +100,12 @@ class DaskExecutor:
                     yield self._take(pending.popleft())
             while pending:
                 yield self._take(pending.popleft())
-        except KilledWorker as e:
+        except (KilledWorker, FutureCancelledError) as e:
+            # KilledWorker: a chunk's workers died more than allowed-failures times; cancelled: every worker
+            # holding the shared object died with it. Scatter anew on the next call.
+            self._scattered.clear()
             raise ComputeError(
-                f"a Dask worker died repeatedly while computing a chunk ({e}); the stage was not stored. "
+                f"Dask workers died while computing a chunk ({type(e).__name__}: {e}); the stage was not stored. "
                 "Check the workers' memory (a chunk's rows) and logs, then run again: finished stages are cached"
             ) from None
         except (OSError, TimeoutError) as e:  # the scheduler connection (CommClosedError is an OSError)
