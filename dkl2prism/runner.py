@@ -80,10 +80,16 @@ def load_run(directory: str | Path) -> Run:
 def run_task(task: Task, out: str | Path, rep: Reporter | None = None, plots: bool = True) -> Run:
     """Run the task in ``out`` (created or resumed) and return the finished run. The run holds the directory's
     lock from start to end: a second run, or an export into it, stops at once with RunDirError."""
+    from dkl2prism.compute import open_executor
     from dkl2prism.io.rundir import unlock_run_dir
 
+    _refuse_unbuilt_compute(task)
     try:
-        return _run_in(task, Path(out), rep or Reporter(), plots)
+        # the executor of [compute] lives for the whole run: a local cluster starts once and the model is
+        # shipped to its workers once; opened before anything is written, so that an unreachable scheduler
+        # stops the run at once, and closed at the end, also on error
+        with open_executor(task.compute) as executor:
+            return _run_in(task, Path(out), rep or Reporter(), plots, executor)
     finally:
         unlock_run_dir(Path(out))
 
@@ -96,8 +102,7 @@ def _refuse_unbuilt_compute(task: Task) -> None:
         raise ConfigError(f"compute.device = {task.compute.device!r}: only 'cpu' is built yet")
 
 
-def _run_in(task: Task, out: Path, rep: Reporter, plots: bool) -> Run:
-    from dkl2prism.compute import open_executor
+def _run_in(task: Task, out: Path, rep: Reporter, plots: bool, executor: Any) -> Run:
     from dkl2prism.export.background import BackgroundExport
     from dkl2prism.io.atomic import atomic_write_text, write_json
     from dkl2prism.io.rundir import RunDir
@@ -109,7 +114,6 @@ def _run_in(task: Task, out: Path, rep: Reporter, plots: bool) -> Run:
     from dkl2prism.tuning import keep_freed_memory_for_reuse
 
     t_start = time.perf_counter()
-    _refuse_unbuilt_compute(task)
     keep_freed_memory_for_reuse()  # every stage allocates and frees large temporaries in loops (tuning.py)
     dfa = make_dfa(task)  # cheap, and fails early on a bad formula
     rd = RunDir.create(out, _task_text(task), {"task": task.name})
@@ -129,10 +133,7 @@ def _run_in(task: Task, out: Path, rep: Reporter, plots: bool) -> Run:
     rep.info(f"  partition: {partition.n_cells} cells, grid {partition.grid_shape.tolist()}")
     export = BackgroundExport(out, rep)
     try:
-        # the executor of [compute] lives for all rounds: a local cluster starts once, the model is shipped
-        # to its workers once; it is closed when the rounds end, also on error
-        with open_executor(task.compute) as executor:
-            rounds = _all_rounds(task, ctx, model, learn_key, dfa, partition, export, executor)
+        rounds = _all_rounds(task, ctx, model, learn_key, dfa, partition, export, executor)
     except BaseException:
         export.stop()  # an interrupted run must not go on writing files after we exit
         raise

@@ -20,6 +20,7 @@ from __future__ import annotations
 import collections
 import contextlib
 import logging
+import os
 from collections.abc import Callable, Iterable, Iterator
 from typing import TYPE_CHECKING, Any, Protocol
 
@@ -129,6 +130,14 @@ class DaskExecutor:
         self._scattered.clear()
 
 
+def _restore_environ(saved: dict[str, str]) -> None:
+    for k in set(os.environ) - set(saved):
+        del os.environ[k]
+    for k, v in saved.items():
+        if os.environ.get(k) != v:
+            os.environ[k] = v
+
+
 @contextlib.contextmanager
 def open_executor(compute: ComputeConfig) -> Iterator[Executor]:
     """The executor of [compute] for the duration of a run: serial, a LocalCluster of ``workers`` one-thread
@@ -143,11 +152,15 @@ def open_executor(compute: ComputeConfig) -> Iterator[Executor]:
                            "(or use scheduler 'none')") from None
     with contextlib.ExitStack() as stack:
         if compute.scheduler == "local":
+            # Dask's nannies live in this process and set the workers' variables (OMP_NUM_THREADS=1,
+            # MALLOC_TRIM_THRESHOLD_, ...) in os.environ before each spawn, and leave them: a process this run
+            # starts afterwards, or a later run in this process (tests), would inherit them. Put them back.
+            stack.callback(_restore_environ, dict(os.environ))
             cluster = stack.enter_context(distributed.LocalCluster(
                 n_workers=compute.workers, threads_per_worker=1, processes=True, dashboard_address=None,
                 silence_logs=logging.ERROR))
             client = stack.enter_context(distributed.Client(cluster))
-            _log.debug(f"Dask LocalCluster of {compute.workers} workers at {cluster.scheduler_address}")
+            _log.info(f"  compute: Dask LocalCluster, {compute.workers} worker processes of one thread")
         else:
             try:
                 client = stack.enter_context(distributed.Client(compute.scheduler, timeout=CONNECT_TIMEOUT_S))
@@ -158,6 +171,8 @@ def open_executor(compute: ComputeConfig) -> Iterator[Executor]:
             if not client.nthreads():
                 raise ComputeError(f"the Dask scheduler at {compute.scheduler} has no workers: start some "
                                    "(dask worker ADDRESS --nthreads 1)")
+            _log.info(f"  compute: Dask scheduler {compute.scheduler}, {sum(client.nthreads().values())} worker "
+                      "threads")
         executor = DaskExecutor(client)
         try:
             yield executor

@@ -3,7 +3,7 @@ compute settings outside the stage keys, no Dask import without it, and a worker
 retried to the same bytes or a clear error with nothing half-written.
 
 The runs are the pinned task (tests/fixtures/pinned.toml: the shipped S-DKL model, 1,024 cells, one
-refinement round), with chunks of CHUNK = 200 cells instead of 4,096 so that every bounding stage of both
+refinement round), with chunks of CHUNK = 50 cells instead of 4,096 so that every bounding stage of both
 rounds is cut into several chunks (the chunk boundaries are the driver's: patching them here reaches the
 workers). A LocalCluster of 2 workers starts in a few seconds.
 """
@@ -28,7 +28,7 @@ from dkl2prism.errors import ComputeError
 from dkl2prism.report import Reporter
 from tests.paths import PINNED, ROOT, TINY
 
-CHUNK = 200
+CHUNK = 50
 BOUNDING = ("relaxation", "posterior_bounds", "transitions")
 
 
@@ -70,7 +70,9 @@ def test_local_cluster_gives_the_same_bytes_and_shares_the_cache(tmp_path: Path,
     pytest.importorskip("distributed", reason="the Dask tests need the 'dask' extra (pip install .[dask])")
     serial, dask = tmp_path / "serial", tmp_path / "dask"
     a = _run(serial)
+    environ = dict(os.environ)
     b = _run(dask, "local", 2)
+    assert dict(os.environ) == environ  # the nannies' OMP_NUM_THREADS=1 etc. are not left behind
     assert (serial / "imdp.drn").read_bytes() == (dask / "imdp.drn").read_bytes()
     assert _stage_arrays(serial) == _stage_arrays(dask)  # every stage of both rounds, bit for bit
     assert [(r["q_yes"], r["q_no"]) for r in a.summary["rounds"]] == [(r["q_yes"], r["q_no"])
@@ -83,12 +85,20 @@ def test_local_cluster_gives_the_same_bytes_and_shares_the_cache(tmp_path: Path,
         assert all(r["timings_s"][s] == 0.0 for s in BOUNDING), r["timings_s"]
 
 
+def _first(marker: Path) -> bool:
+    """Whether this is the first call to create ``marker`` (atomic: two workers starting at once race)."""
+    try:
+        os.close(os.open(marker, os.O_CREAT | os.O_EXCL | os.O_WRONLY))
+    except FileExistsError:
+        return False
+    return True
+
+
 def _dies(marker: Path, every_time: bool, model: Any, chunk: Any) -> Any:
     """The posterior chunk, but the worker running it kills itself (once, or every time)."""
     from dkl2prism.bounds.stage import posterior_on_boxes
 
-    if every_time or not marker.exists():
-        marker.write_text(str(os.getpid()))
+    if every_time or _first(marker):
         os.kill(os.getpid(), signal.SIGKILL)
     lo, hi, relaxations = chunk
     return posterior_on_boxes(model, lo, hi, relaxations)
@@ -130,6 +140,17 @@ def test_workers_that_keep_dying_stop_the_run_with_a_clear_error(tmp_path: Path,
     posterior = out / "stages" / "posterior_bounds"
     assert not posterior.exists() or not list(posterior.iterdir())  # nothing half-written
     assert not (out / "imdp.drn").exists()
+
+
+def test_an_unreachable_scheduler_stops_the_run_before_it_writes(capsys: pytest.CaptureFixture[str],
+                                                                  tmp_path: Path,
+                                                                  monkeypatch: pytest.MonkeyPatch) -> None:
+    pytest.importorskip("distributed", reason="the Dask tests need the 'dask' extra (pip install .[dask])")
+    from tests.test_cli import run_rejected
+
+    monkeypatch.setattr(compute_executor, "CONNECT_TIMEOUT_S", 2)
+    run_rejected(capsys, tmp_path, TINY, r"could not reach the Dask scheduler at tcp://127\.0\.0\.1:9",
+                 extra=("--dask", "tcp://127.0.0.1:9"))
 
 
 def test_an_unreachable_scheduler_is_a_clear_error(monkeypatch: pytest.MonkeyPatch) -> None:
