@@ -80,25 +80,22 @@ def load_run(directory: str | Path) -> Run:
 def run_task(task: Task, out: str | Path, rep: Reporter | None = None, plots: bool = True) -> Run:
     """Run the task in ``out`` (created or resumed) and return the finished run. The run holds the directory's
     lock from start to end: a second run, or an export into it, stops at once with RunDirError."""
+    from dkl2prism.bounds.device import check_device
+    from dkl2prism.compute import open_executor
     from dkl2prism.io.rundir import unlock_run_dir
 
+    check_device(task.compute.device)  # "cuda" without a visible GPU: a ConfigError naming both, nothing written
     try:
-        return _run_in(task, Path(out), rep or Reporter(), plots)
+        # the executor of [compute] lives for the whole run: a local cluster starts once and the model is
+        # shipped to its workers once; opened before anything is written, so that an unreachable scheduler
+        # stops the run at once, and closed at the end, also on error
+        with open_executor(task.compute) as executor:
+            return _run_in(task, Path(out), rep or Reporter(), plots, executor)
     finally:
         unlock_run_dir(Path(out))
 
 
-def _refuse_unbuilt_compute(task: Task) -> None:
-    """[compute] settings whose path is not built yet: refused, never run silently in one process on the CPU."""
-    from dkl2prism.bounds.device import check_device
-    from dkl2prism.errors import ConfigError
-
-    if task.compute.uses_dask:
-        raise ConfigError(f"compute.scheduler = {task.compute.scheduler!r}: the Dask path is not built yet")
-    check_device(task.compute.device)  # "cuda" without a visible GPU: a ConfigError naming both
-
-
-def _run_in(task: Task, out: Path, rep: Reporter, plots: bool) -> Run:
+def _run_in(task: Task, out: Path, rep: Reporter, plots: bool, executor: Any) -> Run:
     from dkl2prism.export.background import BackgroundExport
     from dkl2prism.io.atomic import atomic_write_text, write_json
     from dkl2prism.io.rundir import RunDir
@@ -110,7 +107,6 @@ def _run_in(task: Task, out: Path, rep: Reporter, plots: bool) -> Run:
     from dkl2prism.tuning import keep_freed_memory_for_reuse
 
     t_start = time.perf_counter()
-    _refuse_unbuilt_compute(task)
     keep_freed_memory_for_reuse()  # every stage allocates and frees large temporaries in loops (tuning.py)
     dfa = make_dfa(task)  # cheap, and fails early on a bad formula
     rd = RunDir.create(out, _task_text(task), {"task": task.name})
@@ -130,7 +126,7 @@ def _run_in(task: Task, out: Path, rep: Reporter, plots: bool) -> Run:
     rep.info(f"  partition: {partition.n_cells} cells, grid {partition.grid_shape.tolist()}")
     export = BackgroundExport(out, rep)
     try:
-        rounds = _all_rounds(task, ctx, model, learn_key, dfa, partition, export)
+        rounds = _all_rounds(task, ctx, model, learn_key, dfa, partition, export, executor)
     except BaseException:
         export.stop()  # an interrupted run must not go on writing files after we exit
         raise
@@ -157,7 +153,7 @@ def _run_in(task: Task, out: Path, rep: Reporter, plots: bool) -> Run:
 
 
 def _all_rounds(task: Task, ctx: Any, model: Any, learn_key: str, dfa: Any, partition: Any,
-                export: Any) -> list[Any]:
+                export: Any, executor: Any = None) -> list[Any]:
     """The initial round, then each refinement round from the plan the previous round's refinement gives;
     the last round's IMDP files are written in the background while its synthesis runs."""
     from dkl2prism.refinement import ChildModel, refine_partition
@@ -177,7 +173,8 @@ def _all_rounds(task: Task, ctx: Any, model: Any, learn_key: str, dfa: Any, part
                 ctx.reporter.info("  no undecided cell left to refine: stopping refinement early")
                 break
         on_imdp = export.start if k == cfg.rounds else None
-        rounds.append(solve_round(task, ctx, model, learn_key, dfa, plan, rounds[-1] if rounds else None, k, on_imdp))
+        rounds.append(solve_round(task, ctx, model, learn_key, dfa, plan, rounds[-1] if rounds else None, k, on_imdp,
+                                  executor))
     return rounds
 
 

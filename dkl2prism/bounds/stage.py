@@ -11,6 +11,11 @@ box is valid on every sub-box, so the intersection of two valid enclosures is on
 alone would keep the slack of the parent's unstable ReLUs, which does not shrink with the child (Dubins
 S-DKL, x1 output on an eighth of a cell: 0.055 wide from the parent's lines, 0.020 fresh, 0.017 sampled).
 
+Both stages bound the new cells in fixed chunks (compute/executor.py: chunk_ranges) through the round's
+executor, in this process or on Dask workers: the same function on the same chunk, so the same bits. A
+chunk carries its boxes and, in a refined round, its children's parents' relaxation rows (renumbered
+0..c−1), so that a worker needs nothing but the model (shipped once) and its chunk.
+
 ``device`` ([compute] device, bounds/device.py): where CROWN's products and the kernel enclosures run. It
 changes the bits of the results, not their soundness, so both keys include it when it is not "cpu" (and
 are unchanged on the CPU).
@@ -27,6 +32,7 @@ import numpy as np
 from dkl2prism.bounds.artifact import PosteriorBounds
 from dkl2prism.bounds.crown import LinearRelaxation
 from dkl2prism.bounds.device import log_placement
+from dkl2prism.compute import SERIAL, Executor, chunk_ranges
 from dkl2prism.report import ProgressCallback
 from dkl2prism.stage import ArrayStage, code_digest, stage_key
 
@@ -128,9 +134,25 @@ def _new_cells(plan: RoundPlan) -> np.ndarray:
     return np.arange(plan.n_kept, plan.partition.n_cells)
 
 
+def _relax_chunk(model: Any, chunk: tuple[Any, ...]) -> tuple[LinearRelaxation, ...] | None:
+    """The relaxation of one chunk of boxes (the executor's task; ``parents`` rows are the chunk's own)."""
+    lo, hi, pieces, parents, device = chunk
+    return relax_boxes(model, lo, hi, pieces, parents=parents,
+                       parent=None if parents is None else np.arange(lo.shape[0]), device=device)
+
+
+def _posterior_chunk(model: Any, chunk: tuple[Any, ...]) -> PosteriorBounds:
+    lo, hi, relaxations, device = chunk
+    return posterior_on_boxes(model, lo, hi, relaxations, device=device)
+
+
 def _device_part(device: str) -> tuple[Any, ...]:
     """The device's part of a stage key: nothing on the CPU (keys as before), else ("device", name)."""
     return () if device == "cpu" else (("device", device),)
+
+
+def _chunk_progress(progress: ProgressCallback, done: int, total: int) -> None:
+    progress(f"cells {done}/{total} ({100.0 * done / max(total, 1):.0f} %)", done, total)
 
 
 @dataclass(frozen=True)
@@ -140,7 +162,8 @@ class RelaxationInputs:
     plan: RoundPlan
     previous: Round | None
     pieces: tuple[int, ...]
-    device: str = "cpu"  # [compute] device
+    executor: Executor = SERIAL  # where the chunks run; not part of the key (the results are identical)
+    device: str = "cpu"  # [compute] device (part of the key off the CPU)
 
 
 class RelaxationStage(ArrayStage):
@@ -163,11 +186,23 @@ class RelaxationStage(ArrayStage):
     def run(self, i: RelaxationInputs, progress: ProgressCallback) -> NetworkRelaxations:
         P, new = i.plan.partition, _new_cells(i.plan)
         prev = None if i.previous is None else i.previous.relaxations
+        if all(ap.network is None for ap in i.model.actions):
+            return NetworkRelaxations(None)
         log_placement(self.name, i.device)
-        fresh = relax_boxes(i.model, P.lower[new], P.upper[new], i.pieces, parents=prev,
-                            parent=None if prev is None else i.plan.parent[new], progress=progress,
-                            device=i.device)
-        if fresh is None or i.plan.n_kept == 0:
+
+        def chunks() -> Any:  # built as they are sent (a refined round's parent rows stay one chunk's)
+            for s, e in chunk_ranges(new.size):
+                c = new[s:e]
+                parents = None if prev is None else tuple(r.rows(i.plan.parent[c]) for r in prev)
+                yield P.lower[c], P.upper[c], i.pieces, parents, i.device
+
+        parts = []
+        for part in i.executor.map(_relax_chunk, chunks(), i.model):
+            parts.append(part)
+            _chunk_progress(progress, sum(p[0].n_boxes for p in parts), new.size)
+        fresh = tuple(LinearRelaxation.concat(per_action) for per_action in zip(*parts))
+        del parts
+        if i.plan.n_kept == 0:
             return NetworkRelaxations(fresh)
         assert prev is not None
         # kept cells are their own parents: their relaxation is the parent's, restricted to itself
@@ -183,7 +218,8 @@ class PosteriorInputs:
     relaxations: NetworkRelaxations
     relaxation_key: str
     previous: Round | None
-    device: str = "cpu"  # [compute] device
+    executor: Executor = SERIAL  # not part of the key (the results are identical)
+    device: str = "cpu"  # [compute] device (part of the key off the CPU)
 
 
 class PosteriorStage(ArrayStage):
@@ -213,11 +249,20 @@ class PosteriorStage(ArrayStage):
 
     def run(self, i: PosteriorInputs, progress: ProgressCallback) -> PosteriorBounds:
         P, new = i.plan.partition, _new_cells(i.plan)
-        rel = i.relaxations.per_action
-        # the new cells' rows of this round's relaxations (every cell is new in the initial round)
-        new_rel = rel if rel is None or i.plan.n_kept == 0 else tuple(r.rows(new) for r in rel)
+        rel = i.relaxations.per_action  # each chunk takes its new cells' rows of them
         log_placement(self.name, i.device)
-        fresh = posterior_on_boxes(i.model, P.lower[new], P.upper[new], new_rel, progress, i.device)
+
+        def chunks() -> Any:
+            for s, e in chunk_ranges(new.size):
+                c = new[s:e]
+                yield P.lower[c], P.upper[c], None if rel is None else tuple(r.rows(c) for r in rel), i.device
+
+        parts: list[PosteriorBounds] = []
+        for part in i.executor.map(_posterior_chunk, chunks(), i.model):
+            parts.append(part)
+            _chunk_progress(progress, sum(p.n_cells for p in parts), new.size)
+        fresh = PosteriorBounds.concat(parts) if len(parts) > 1 else parts[0]
+        del parts
         if i.plan.n_kept == 0:
             return fresh
         assert i.previous is not None

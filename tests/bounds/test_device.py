@@ -124,8 +124,9 @@ def test_the_device_is_in_the_bounding_keys_only_off_the_cpu() -> None:
     post = PosteriorStage()
 
     def keys(*device: str) -> tuple[str, str]:
-        r = RelaxationInputs(None, "learn", plan, None, (1, 1), *device)
-        p = PosteriorInputs(None, plan, None, "relax", None, *device)  # type: ignore[arg-type]
+        on = {"device": device[0]} if device else {}
+        r = RelaxationInputs(None, "learn", plan, None, (1, 1), **on)
+        p = PosteriorInputs(None, plan, None, "relax", None, **on)  # type: ignore[arg-type]
         return rel.key(r), post.key(p)
 
     assert keys("cpu") == keys()
