@@ -32,7 +32,10 @@ EXPERIMENTS = {
     "sys2d-s-dkl-2x200": ("sys2d_phi2", "s-dkl", 2, 200),
     "dubins-gp": ("dubins_phi1", "gp", 2, 10_000),
     "dubins-f-dkl": ("dubins_phi1", "f-dkl", 2, 10_000),
-    "dubins-s-dkl": ("dubins_phi1", "s-dkl", 2, 9_200),
+    # issue 15: four rounds of 4,600 splits reach the same final size as two of 9,200 with less Q^? (8 of
+    # 2,300 do worse: BENCHMARKS.md)
+    "dubins-s-dkl": ("dubins_phi1", "s-dkl", 4, 4_600),
+    "dubins-s-dkl-2x9200": ("dubins_phi1", "s-dkl", 2, 9_200),
     # the paper's tool's rule where no action guarantees anything (lowest action index): its accounting
     "dubins-s-dkl-lowest": ("dubins_phi1", "s-dkl", 2, 9_200, "lowest"),
     "sys5d-s-dkl": ("sys5d_phi1", "s-dkl", 2, 10_700),
