@@ -142,6 +142,13 @@ class SynthesisConfig:
     # lowest-index action, the rule of the paper's tool (its value iteration keeps the first of tied actions).
     # Changes p̂ there (so Q^no / Q^?), never p̌ by more than the precision.
     no_guarantee_action: NoGuaranteeAction = "storm"
+    # After synthesis, tighten p̌ / p̂ of the SAME strategy with per-dimension ("orthogonally decoupled")
+    # transition sets: the successor of one x is a product of 1-D Gaussians, not any distribution within the
+    # joint cell intervals (synthesis/decoupled.py). Sound: a monotone iteration from the run's certified bounds
+    # under an operator that is below the true one-step expectation. Opt-in because it costs another pass
+    # over the product per sweep (Dubins 25,600 cells: ≈ 30 s) and helps only where cells are small against
+    # the noise in several dimensions at once (Dubins Q^? 37.93 → 28.35 %; the 2D demo: no change).
+    decoupled: bool = False
 
     def __post_init__(self) -> None:
         _check_fields(self, "synthesis")

@@ -109,7 +109,8 @@ def solve_round(task: Task, ctx: StageContext, model: Any, learn_key: str, dfa: 
     ctx.reporter.debug(f"IMDP: {imdp.n_states} states, {imdp.n_rows} rows, {imdp.n_transitions} transitions")
     if on_imdp is not None:
         on_imdp(imdp)
-    result = stage(SynthesisStage(), SynthesisInputs(task, imdp, keys["transitions"], dfa))
+    result = stage(SynthesisStage(), SynthesisInputs(task, imdp, keys["transitions"], dfa, bounds,
+                                                     plan.partition))
     report_synthesis(result.record, ctx.reporter)
     tables = strategy_tables(task, plan.partition, dfa, result)
     seconds = dict(ctx.seconds)

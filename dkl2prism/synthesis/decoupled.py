@@ -245,6 +245,17 @@ def level_min(W: np.ndarray, lo: np.ndarray, hi: np.ndarray, sound: bool = True)
     return np.clip(np.nextafter(g - allowance, -np.inf), 0.0, 1.0)
 
 
+def recursive_min(W: np.ndarray, lo: list[np.ndarray], hi: list[np.ndarray], sound: bool = True) -> np.ndarray:
+    """W_0 (R,) from W_n (R, S_1, …, S_n) and the per-dimension boxes lo[d], hi[d] (R, S_d): the min over
+    B_d along axis d, innermost dimension first (each level pointwise in the prefix k_<d)."""
+    n = len(lo)
+    R = W.shape[0]
+    for d in reversed(range(n)):
+        shp = (R,) + (1,) * d + (-1,)
+        W = level_min(W, lo[d].reshape(shp), hi[d].reshape(shp), sound=sound)
+    return W
+
+
 # ---------------------------------------------------------------------------------------------------
 # Reachability problems over the product and their Bellman operator
 
@@ -354,14 +365,9 @@ class Operator:
         idx = ch.index if ch.index is not None else self._index(ch)
         ext = np.concatenate([values, [0.0, outside]])
         W = ext[idx]
-        n = len(ch.g)
-        R = ch.states.size
-        if maximise:
-            W = -W
-        for d in reversed(range(n)):
-            shp = (R,) + (1,) * d + (-1,)
-            W = level_min(W, ch.lo[d].reshape(shp), ch.hi[d].reshape(shp), sound=sound and not maximise)
-        return -W if maximise else W
+        if maximise:  # max_p p·W = −min_p p·(−W), level by level
+            return -recursive_min(-W, ch.lo, ch.hi, sound=False)
+        return recursive_min(W, ch.lo, ch.hi, sound=sound)
 
     def bellman(self, values: np.ndarray, outside: float, sound: bool = True) -> np.ndarray:
         """(n_states,) T̃(values) at the live states, ``values`` elsewhere."""
@@ -456,11 +462,17 @@ def certify_lower(op: Operator, prob: Problem, candidate: np.ndarray, eta: float
 
 
 def decoupled_bounds(partition: Partition, bounds: PosteriorBounds, noise: np.ndarray, tables: StrategyTables,
-                     sweeps: int = SWEEPS, tol: float = TOLERANCE) -> tuple[np.ndarray, np.ndarray, dict[str, Any]]:
+                     sweeps: int = SWEEPS, tol: float = TOLERANCE, certified: bool = True
+                     ) -> tuple[np.ndarray, np.ndarray, dict[str, Any]]:
     """(p̌, p̂) per (cell, DFA state), tightened by the decoupled operator under the tables' strategy, and a
     record {"certified", "states_raised", "seconds", ...}. p̌_out ≥ the tables' p̌ and p̂_out ≤ their p̂; both
     stay bounds of the true probability under the strategy (module docstring: monotone iteration from the
-    run's certified bounds). NaN entries (unreachable product states) stay NaN."""
+    run's certified bounds). NaN entries (unreachable product states) stay NaN.
+
+    ``certified`` False says the tables' bounds are not certified (synthesis fell back to value iteration that
+    stopped early): the iteration then starts from 0 (p̌) and 1 (p̂), whose iterates are certified by
+    monotonicity alone (Kleene: T^k(0) ≤ lfp), and the output, still combined with the tables' bounds, is as
+    uncertified as they are (the record says so)."""
     t0 = time.perf_counter()
     shape = tables.p_lo.shape
     p_lo, p_hi = tables.p_lo.copy(), tables.p_hi.copy()
@@ -471,13 +483,13 @@ def decoupled_bounds(partition: Partition, bounds: PosteriorBounds, noise: np.nd
                             "skipped": str(e)}
     lo0 = np.nan_to_num(p_lo.reshape(-1), nan=0.0)
     succ = op.problem(failure=False)
-    v, sweeps_lo, change_lo = op.iterate(lo0, succ, sweeps, tol)
+    v, sweeps_lo, change_lo = op.iterate(lo0 if certified else np.zeros_like(lo0), succ, sweeps, tol)
     # 1 − p̂ rounded down is ≤ the certified failure lower bound p̂ was made from (p̂ = that rounded up from 1 − it)
     hi0 = np.nan_to_num(p_hi.reshape(-1), nan=1.0)
     y0 = 1.0 - hi0
     y0 = np.where(hi0 >= 0.5, y0, np.nextafter(y0, -np.inf)).clip(0.0, 1.0)  # exact for p̂ ≥ 1/2 (Sterbenz)
     fail = op.problem(failure=True)
-    y, sweeps_hi, change_hi = op.iterate(y0, fail, sweeps, tol)
+    y, sweeps_hi, change_hi = op.iterate(y0 if certified else np.zeros_like(y0), fail, sweeps, tol)
     new_lo = np.maximum(lo0, v).reshape(shape)
     new_hi = np.minimum(hi0, one_minus_up(y)).reshape(shape)
     nan = np.isnan(tables.p_lo)
@@ -485,7 +497,7 @@ def decoupled_bounds(partition: Partition, bounds: PosteriorBounds, noise: np.nd
     new_lo = np.where(live, new_lo, tables.p_lo)
     new_hi = np.where(live, new_hi, tables.p_hi)
     raised = int(np.sum(new_lo[live] > tables.p_lo[live])) + int(np.sum(new_hi[live] < tables.p_hi[live]))
-    record = {"certified": True, "states_raised": raised, "seconds": time.perf_counter() - t0,
+    record = {"certified": bool(certified), "states_raised": raised, "seconds": time.perf_counter() - t0,
               "sweeps": [sweeps_lo, sweeps_hi], "last_change": [change_lo, change_hi],
               "rows": int(op.states.size), "chunks": len(op.chunks)}
     return new_lo, new_hi, record

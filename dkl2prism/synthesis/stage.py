@@ -52,8 +52,13 @@ def make_dfa(task: Task) -> Any:
     return ltlf_to_dfa(task.formula, tuple(task.regions))
 
 
-def synthesize_round(task: Task, imdp: IMDP, dfa: Any, progress: ProgressCallback | None = None) -> RoundStrategy:
-    """Product with the DFA, Storm's robust strategy (improved and certified), p̌ and p̂ per (cell, DFA state)."""
+def synthesize_round(task: Task, imdp: IMDP, dfa: Any, progress: ProgressCallback | None = None,
+                     bounds: Any = None, partition: Partition | None = None) -> RoundStrategy:
+    """Product with the DFA, Storm's robust strategy (improved and certified), p̌ and p̂ per (cell, DFA state).
+
+    With ``synthesis.decoupled`` the bounds of that strategy are then tightened by the decoupled operator
+    (synthesis/decoupled.py), which needs the round's posterior ``bounds`` (PosteriorBounds (n_actions,
+    n_cells, n)) and ``partition``; the strategy is unchanged."""
     from dkl2prism.spec import build_product
     from dkl2prism.synthesis import synthesize
 
@@ -73,7 +78,35 @@ def synthesize_round(task: Task, imdp: IMDP, dfa: Any, progress: ProgressCallbac
     p_lo[:, acc], p_hi[:, acc] = 1.0, 1.0
     p_lo[:, rej], p_hi[:, rej] = 0.0, 0.0
     strategy = np.where(np.isnan(p_lo), NO_ACTION, strategy).astype(np.int64)
-    return RoundStrategy(strategy, p_lo, p_hi, int(product.n_states), result.record(), product_s)
+    record = result.record()
+    if cfg.decoupled:
+        if bounds is None or partition is None:
+            raise ValueError("synthesis.decoupled needs the round's posterior bounds and partition")
+        p_lo, p_hi, record["decoupled"] = _decoupled(task, partition, dfa, bounds, strategy, p_lo, p_hi,
+                                                     bool(record["certified"]), progress)
+    return RoundStrategy(strategy, p_lo, p_hi, int(product.n_states), record, product_s)
+
+
+def _decoupled(task: Task, partition: Partition, dfa: Any, bounds: Any, strategy: np.ndarray, p_lo: np.ndarray,
+               p_hi: np.ndarray, certified: bool, progress: ProgressCallback | None
+               ) -> tuple[np.ndarray, np.ndarray, dict[str, Any]]:
+    """The strategy's p̌ / p̂ tightened by the decoupled operator, and its record (with the joint IMDP's
+    Q^yes / Q^no / Q^? for comparison)."""
+    from dkl2prism.synthesis.decoupled import decoupled_bounds
+
+    tables = strategy_tables(task, partition, dfa, RoundStrategy(strategy, p_lo, p_hi, 0, {}))
+    noise = np.asarray(task.system.noise_var, dtype=np.float64)
+    new_lo, new_hi, rec = decoupled_bounds(partition, bounds, noise, tables, certified=certified)
+    cells = np.arange(partition.n_cells)
+    s0 = tables.initial_dfa_state(cells)
+    thr, vol = task.synthesis.threshold, partition.volumes
+    total = float(vol.sum())
+    yes, no = p_lo[cells, s0] >= thr, p_hi[cells, s0] < thr
+    rec["joint"] = {"q_yes": float(vol[yes].sum() / total), "q_no": float(vol[no].sum() / total),
+                    "q_maybe": float(vol[~yes & ~no].sum() / total)}
+    if progress is not None:
+        progress(f"decoupled bounds: {rec['states_raised']} product states tightened in {rec['seconds']:.1f} s")
+    return new_lo, new_hi, rec
 
 
 def report_synthesis(record: dict[str, Any], rep: Reporter) -> None:
@@ -88,6 +121,10 @@ def report_synthesis(record: dict[str, Any], rep: Reporter) -> None:
         rep.warn(f"synthesis NOT certified: {record['method']}. p_lo and p_hi come from value iteration that "
                  "stopped early; they err on the safe side but have no error bound.")
         rep.warn("!" * 78)
+    dec = record.get("decoupled")
+    if dec is not None:
+        rep.info(f"  decoupled bounds: {dec['states_raised']} product states tightened in {dec['seconds']:.1f} s "
+                 f"(joint IMDP: Q^yes {100 * dec['joint']['q_yes']:.2f} %, Q^? {100 * dec['joint']['q_maybe']:.2f} %)")
 
 
 def strategy_tables(task: Task, partition: Partition, dfa: Any, result: RoundStrategy) -> StrategyTables:
@@ -115,6 +152,8 @@ class SynthesisInputs:
     imdp: IMDP
     imdp_key: str
     dfa: Any
+    bounds: Any = None  # the round's PosteriorBounds: only synthesis.decoupled reads them (its key: imdp_key)
+    partition: Partition | None = None
 
 
 class SynthesisStage(ArrayStage):
@@ -135,4 +174,4 @@ class SynthesisStage(ArrayStage):
         return f"Storm robust synthesis (precision {cfg.precision:g}), certified evaluation"
 
     def run(self, i: SynthesisInputs, progress: ProgressCallback) -> RoundStrategy:
-        return synthesize_round(i.task, i.imdp, i.dfa, progress)
+        return synthesize_round(i.task, i.imdp, i.dfa, progress, i.bounds, i.partition)
