@@ -65,6 +65,8 @@ m = v'(s*) − V_od(s*) < T(v')(s*) − T(V_od)(s*) ≤ p*·(v' − V_od) ≤ m,
 Kleene iterates T^k(1_target) are below every T-pre-fixed point, L among them.) :func:`certify_lower` makes
 such a v' from a candidate: shifted down by η·w (w ≈ the worst expected number of steps, so the strict check
 has a margin ≈ η per state), failing states lowered by a margin relative to their deficit until it passes.
+:func:`decoupled_bounds` runs it on both of its results as a cross-check that does not lean on the run's
+bounds (Dubins φ1: both pass, the certified vector at most 1e-12 below the output).
 
 Float soundness of T̃ (per level, along the slot axis, L entries): by weak duality, for every λ
     min_{p ∈ B} p·W ≥ g(λ) = λ + Σ_k lo_k (W_k − λ)⁺ − Σ_k hi_k (λ − W_k)⁺
@@ -96,6 +98,7 @@ MAX_ELEMENTARY = 50_000_000  # elementary boxes of a partition beyond which the 
 OUTSIDE, ZERO = -1, -2  # slot codes: outside X; merged / padding (value 0)
 SWEEPS = 200  # default sweep budget of the monotone iteration
 TOLERANCE = 1e-9  # ... which stops once no value moves by more than this in a sweep
+INDEPENDENT_STEP_SWEEPS = 8  # sweeps of the expected steps w (the certificate's shift direction) in decoupled_bounds
 
 
 # ---------------------------------------------------------------------------------------------------
@@ -462,7 +465,7 @@ def certify_lower(op: Operator, prob: Problem, candidate: np.ndarray, eta: float
 
 
 def decoupled_bounds(partition: Partition, bounds: PosteriorBounds, noise: np.ndarray, tables: StrategyTables,
-                     sweeps: int = SWEEPS, tol: float = TOLERANCE, certified: bool = True
+                     sweeps: int = SWEEPS, tol: float = TOLERANCE, certified: bool = True, independent: bool = True
                      ) -> tuple[np.ndarray, np.ndarray, dict[str, Any]]:
     """(p̌, p̂) per (cell, DFA state), tightened by the decoupled operator under the tables' strategy, and a
     record {"certified", "states_raised", "seconds", ...}. p̌_out ≥ the tables' p̌ and p̂_out ≤ their p̂; both
@@ -472,7 +475,12 @@ def decoupled_bounds(partition: Partition, bounds: PosteriorBounds, noise: np.nd
     ``certified`` False says the tables' bounds are not certified (synthesis fell back to value iteration that
     stopped early): the iteration then starts from 0 (p̌) and 1 (p̂), whose iterates are certified by
     monotonicity alone (Kleene: T^k(0) ≤ lfp), and the output, still combined with the tables' bounds, is as
-    uncertified as they are (the record says so)."""
+    uncertified as they are (the record says so).
+
+    ``independent``: also run the strict certificate (:func:`certify_lower`, which does not use the run's
+    bounds) on both results; the record's "independent" says whether each passed, how many states its repair
+    lowered and by how much at most the certified vector lies below the output (the η·w shift, ~1e-12). The
+    output is the monotone iteration's either way."""
     t0 = time.perf_counter()
     shape = tables.p_lo.shape
     p_lo, p_hi = tables.p_lo.copy(), tables.p_hi.copy()
@@ -490,6 +498,15 @@ def decoupled_bounds(partition: Partition, bounds: PosteriorBounds, noise: np.nd
     y0 = np.where(hi0 >= 0.5, y0, np.nextafter(y0, -np.inf)).clip(0.0, 1.0)  # exact for p̂ ≥ 1/2 (Sterbenz)
     fail = op.problem(failure=True)
     y, sweeps_hi, change_hi = op.iterate(y0 if certified else np.zeros_like(y0), fail, sweeps, tol)
+    check: dict[str, Any] = {}
+    if independent:
+        t1 = time.perf_counter()
+        for name, prob, vec in (("lower", succ, v), ("upper", fail, y)):
+            c = certify_lower(op, prob, vec, step_sweeps=INDEPENDENT_STEP_SWEEPS)
+            live_s = op.states
+            check[name] = {"passed": c.passed, "lowered": c.lowered,
+                           "max_shortfall": float(np.max(vec[live_s] - c.values[live_s], initial=0.0))}
+        check["seconds"] = time.perf_counter() - t1
     new_lo = np.maximum(lo0, v).reshape(shape)
     new_hi = np.minimum(hi0, one_minus_up(y)).reshape(shape)
     nan = np.isnan(tables.p_lo)
@@ -500,4 +517,6 @@ def decoupled_bounds(partition: Partition, bounds: PosteriorBounds, noise: np.nd
     record = {"certified": bool(certified), "states_raised": raised, "seconds": time.perf_counter() - t0,
               "sweeps": [sweeps_lo, sweeps_hi], "last_change": [change_lo, change_hi],
               "rows": int(op.states.size), "chunks": len(op.chunks)}
+    if independent:
+        record["independent"] = check
     return new_lo, new_hi, record

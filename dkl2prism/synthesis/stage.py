@@ -105,7 +105,9 @@ def _decoupled(task: Task, partition: Partition, dfa: Any, bounds: Any, strategy
     rec["joint"] = {"q_yes": float(vol[yes].sum() / total), "q_no": float(vol[no].sum() / total),
                     "q_maybe": float(vol[~yes & ~no].sum() / total)}
     if progress is not None:
-        progress(f"decoupled bounds: {rec['states_raised']} product states tightened in {rec['seconds']:.1f} s")
+        ind = rec.get("independent", {})
+        progress(f"decoupled bounds: {rec['states_raised']} product states tightened in {rec['seconds']:.1f} s; "
+                 f"independent certificate: lower {ind.get('lower')}, upper {ind.get('upper')}")
     return new_lo, new_hi, rec
 
 
@@ -123,8 +125,15 @@ def report_synthesis(record: dict[str, Any], rep: Reporter) -> None:
         rep.warn("!" * 78)
     dec = record.get("decoupled")
     if dec is not None:
+        ind = dec.get("independent")
+        also = ""
+        if ind is not None:
+            ok = ind["lower"]["passed"] and ind["upper"]["passed"]
+            also = (f"; the strict certificate {'also holds' if ok else 'does NOT hold'} without the run's bounds "
+                    f"({ind['lower']['lowered'] + ind['upper']['lowered']} states lowered by its repair)")
         rep.info(f"  decoupled bounds: {dec['states_raised']} product states tightened in {dec['seconds']:.1f} s "
-                 f"(joint IMDP: Q^yes {100 * dec['joint']['q_yes']:.2f} %, Q^? {100 * dec['joint']['q_maybe']:.2f} %)")
+                 f"(joint IMDP: Q^yes {100 * dec['joint']['q_yes']:.2f} %, Q^? {100 * dec['joint']['q_maybe']:.2f} %)"
+                 + also)
 
 
 def strategy_tables(task: Task, partition: Partition, dfa: Any, result: RoundStrategy) -> StrategyTables:

@@ -251,6 +251,9 @@ def test_bounds_hold_in_simulation(refined: bool) -> None:
     tables = tables_for(P, actions)
     p_lo, p_hi, rec = D.decoupled_bounds(P, b, noise, tables, sweeps=2000, tol=1e-14)
     assert rec["certified"] and rec["states_raised"] > 0
+    ind = rec["independent"]
+    assert ind["lower"]["passed"] and ind["upper"]["passed"]
+    assert ind["lower"]["max_shortfall"] < 1e-9 and ind["upper"]["max_shortfall"] < 1e-9
     live = tables.strategy[:, 0] >= 0
     assert np.all(p_lo[live, 0] <= p_hi[live, 0])
     assert p_lo[live, 0].max() > 0.05 and p_hi[live, 0].min() < 0.95  # not trivial
@@ -309,6 +312,7 @@ def test_tiny_run_never_worse_and_recorded(tiny_pair: tuple[Path, Path]) -> None
     assert "decoupled" not in r0["synthesis"]
     rec = d0["synthesis"]["decoupled"]
     assert rec["certified"] is True and rec["seconds"] >= 0 and rec["states_raised"] >= 0
+    assert rec["independent"]["lower"]["passed"] and rec["independent"]["upper"]["passed"]
     assert d0["q_yes"] >= r0["q_yes"] and d0["q_no"] >= r0["q_no"]
     assert rec["joint"]["q_yes"] == pytest.approx(r0["q_yes"])
     assert rec["joint"]["q_maybe"] == pytest.approx(r0["q_maybe"])
