@@ -146,7 +146,7 @@ class SynthesisConfig:
     # transition sets: the successor of one x is a product of 1-D Gaussians, not any distribution within the
     # joint cell intervals (synthesis/decoupled.py). Sound: a monotone iteration from the run's certified bounds
     # under an operator that is below the true one-step expectation. Opt-in because it costs another pass
-    # over the product per sweep (Dubins 25,600 cells: ≈ 30 s) and helps only where cells are small against
+    # over the product per sweep (Dubins 25,600 cells: ≈ 24 s) and helps only where cells are small against
     # the noise in several dimensions at once (Dubins Q^? 37.93 → 28.35 %; the 2D demo: no change).
     decoupled: bool = False
 
