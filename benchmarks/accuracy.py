@@ -50,7 +50,7 @@ def main(argv: list[str] | None = None) -> int:
               f"gp {task.model.gp_steps} steps lr {task.model.gp_lr}", flush=True)
         t0 = time.perf_counter()
         results = run_accuracy(task, args.models, args.n_test, args.seed, action=args.action,
-                               progress=lambda msg: print("  " + msg, flush=True))
+                               progress=lambda msg, *_: print("  " + msg, flush=True))
         table = format_accuracy_table(results)
         print(table, flush=True)
         doc = {

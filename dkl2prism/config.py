@@ -71,9 +71,16 @@ class ModelConfig:
     # (learning/networks.py: with_linear_part); CROWN bounds it far more tightly where f is mostly linear
     # (BENCHMARKS.md: sys5d Q^? 66.60 → 37.28 %, Dubins 42.25 → 37.96 % initially). false: the plain MLP.
     linear_part: bool = True
-    epochs: int = 200  # network pre-training epochs (stochastic mini-batches)
+    epochs: int = 200  # network pre-training epochs (stochastic mini-batches); with early stopping the limit
     batch_size: int = 64
     lr: float = 1e-3
+    # Early stopping of the network pre-training (learning/networks.py: train_networks): this share of each
+    # network's points is held out, and each network keeps the weights of its best epoch on it; training ends
+    # once no network has improved for `patience` epochs. With noisy targets the networks fit the noise after
+    # their best epoch (Dubins: best near epoch 20 of 150), so this is faster and as accurate (BENCHMARKS.md,
+    # learning speed). 0: no hold-out, all `epochs` epochs on all points (the behaviour before issue 16).
+    val_fraction: float = 0.1
+    patience: int = 10
     gp_steps: int = 150  # Adam steps on the exact marginal likelihood
     gp_lr: float = 0.1
     calibrate: bool = True  # held-out additive variance floor so that 2σ coverage is honest (learning/calibration.py)
@@ -82,8 +89,15 @@ class ModelConfig:
 
     def __post_init__(self) -> None:
         # kind and networks are Literal fields: checked against their choices here. The training settings
-        # are checked where the model is trained (learning/model.py: _check_inputs).
+        # are checked where the model is trained (learning/model.py: _check_inputs), except the early-stopping
+        # ones, new in issue 16, which are checked when the task is read.
         _check_fields(self, "model")
+        if not 0 <= self.val_fraction < 1:
+            raise ConfigError(f"model.val_fraction (the share of the network data held out for early stopping) "
+                              f"must be in [0, 1), got {self.val_fraction}; 0 switches early stopping off")
+        if self.patience < 1:
+            raise ConfigError(f"model.patience (epochs without a better validation loss before the network "
+                              f"pre-training stops) must be at least 1, got {self.patience}")
 
 
 @dataclass(frozen=True)

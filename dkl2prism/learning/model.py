@@ -221,7 +221,8 @@ def train_model(model_cfg: ModelConfig, system: System, d_a: Dataset, d_pred: Da
             epochs = max(1, epochs * steps_full // max(1, steps_l))
         trainer = train_networks_per_output if per_output else train_networks
         trained, mse = trainer([d[0] for d in data], [d[1] for d in data], model_cfg.hidden,
-                               epochs, model_cfg.batch_size, model_cfg.lr, seed, progress, model_cfg.linear_part)
+                               epochs, model_cfg.batch_size, model_cfg.lr, seed, progress, model_cfg.linear_part,
+                               model_cfg.val_fraction, model_cfg.patience)
         nets = list(trained)
 
     # GP inputs and standardised targets for every (action, dim) pair, flattened as index a * n + j.

@@ -81,17 +81,28 @@ def _epoch_batches(n_points: np.ndarray, batch_size: int, epochs: int, rng: np.r
 def train_networks(xs: Sequence[np.ndarray], ys: Sequence[np.ndarray], hidden: Sequence[int], epochs: int,
                    batch_size: int, lr: float, seed: int,
                    progress: ProgressCallback | None = None,
-                   linear_part: bool = False) -> tuple[list[nn.Sequential], np.ndarray]:
+                   linear_part: bool = False, val_fraction: float = 0.0, patience: int = 10
+                   ) -> tuple[list[nn.Sequential], np.ndarray]:
     """Train one MLP n -> hidden -> n_y per action on (xs[a], ys[a]) (n_y = ys[a].shape[1]); return frozen
     float64 networks mapping raw x to raw predicted targets, and each final training MSE per target (A, n_y).
 
     ``linear_part``: each network is y ≈ C x + d + N(x), with C, d the least-squares linear fit of the data
     and the MLP N trained on the residual y - (C x + d); see :func:`with_linear_part` for why and how.
+
+    ``val_fraction`` > 0: early stopping. That share of each network's points (a seeded random split) is
+    held out, the network trains on the rest, and after every epoch its validation MSE is measured; each
+    network keeps the weights of its best validation epoch, and training stops once every network has gone
+    ``patience`` epochs without a new best (``epochs`` is then only the limit; the step-size schedule is
+    still the one of ``epochs`` epochs). Why: with noisy targets the networks reach their best held-out
+    error early and then fit the noise (Dubins: best near epoch 20 of 150, the error to the true f 1.7
+    times larger at epoch 150; BENCHMARKS.md, learning speed), so stopping there is both faster and no
+    less accurate. The returned MSE is still on all points. ``val_fraction`` = 0: all points, all epochs.
     """
     if linear_part:
         fits = [_linear_fit(x, y) for x, y in zip(xs, ys)]
         resid = [y - (x @ C.T + d) for (x, y), (C, d) in zip(zip(xs, ys), fits)]
-        mlps, _ = train_networks(xs, resid, hidden, epochs, batch_size, lr, seed, progress)
+        mlps, _ = train_networks(xs, resid, hidden, epochs, batch_size, lr, seed, progress,
+                                 val_fraction=val_fraction, patience=patience)
         nets = [with_linear_part(m, C, d, x.min(axis=0), x.max(axis=0)) for m, (C, d), x in zip(mlps, fits, xs)]
         mse = np.stack([np.mean((_forward_np(net, x) - y) ** 2, axis=0) for net, x, y in zip(nets, xs, ys)])
         return nets, mse
@@ -105,14 +116,11 @@ def train_networks(xs: Sequence[np.ndarray], ys: Sequence[np.ndarray], hidden: S
     sx = np.stack([np.where(x.std(axis=0) > 1e-12, x.std(axis=0), 1.0) for x in xs])
     my = np.stack([y.mean(axis=0) for y in ys])
     sy = np.stack([np.where(y.std(axis=0) > 1e-12, y.std(axis=0), 1.0) for y in ys])
-    n_points = np.array([len(x) for x in xs])
-    n_max = int(n_points.max())
-    # Pad to (A, N_max, n); the batch indices never reach the padding.
-    xs_t = torch.zeros(n_nets, n_max, n)
-    ys_t = torch.zeros(n_nets, n_max, n_y)
-    for a in range(n_nets):
-        xs_t[a, : n_points[a]] = torch.as_tensor((xs[a] - mx[a]) / sx[a], dtype=torch.float32)
-        ys_t[a, : n_points[a]] = torch.as_tensor((ys[a] - my[a]) / sy[a], dtype=torch.float32)
+    train_idx, val_idx = _validation_split([len(x) for x in xs], val_fraction, seed)
+    if val_fraction > 0 and not val_idx and progress is not None:
+        progress(f"network pretraining: too few points to hold out {val_fraction:.0%} for early stopping; "
+                 f"training on all points for {epochs} epochs")
+    xs_t, ys_t, n_points = _padded(xs, ys, mx, sx, my, sy, train_idx)
 
     sizes = [n, *hidden, n_y]
     layers = _init_batched_layers(sizes, n_nets, gen)
@@ -120,10 +128,14 @@ def train_networks(xs: Sequence[np.ndarray], ys: Sequence[np.ndarray], hidden: S
     opt = torch.optim.Adam(params, lr=lr, fused=True)
     batches, b = _epoch_batches(n_points, batch_size, epochs, rng)
     batches_t = torch.as_tensor(batches)
-    steps = batches_t.shape[0]
-    report_every = max(1, steps // 5)
+    val = None
+    if val_idx:
+        xv, yv, n_val = _padded(xs, ys, mx, sx, my, sy, val_idx)
+        # mask (A, N_val_max, 1) of the real points, and 1 / (points * outputs) per network for the mean
+        mask = (torch.arange(xv.shape[1])[None, :] < torch.as_tensor(n_val)[:, None]).unsqueeze(-1)
+        val = (xv, yv, mask.to(torch.float32), torch.as_tensor(1.0 / (n_val * n_y), dtype=torch.float32))
     with single_threaded():  # tiny batched matmuls: see threads.py
-        _run_steps(layers, opt, xs_t, ys_t, batches_t, lr, n_nets, report_every, progress)
+        _run_steps(layers, opt, xs_t, ys_t, batches_t, lr, n_nets, epochs, progress, val, patience)
 
     nets = [_fold_into_sequential(layers, a, mx[a], sx[a], my[a], sy[a]) for a in range(n_nets)]
     mse = np.stack([
@@ -132,28 +144,91 @@ def train_networks(xs: Sequence[np.ndarray], ys: Sequence[np.ndarray], hidden: S
     return nets, mse
 
 
+def _validation_split(n_points: Sequence[int], val_fraction: float, seed: int
+                      ) -> tuple[list[np.ndarray] | None, list[np.ndarray]]:
+    """(training indices, validation indices) per network: floor(val_fraction N_a) random points held out.
+    ``(None, [])`` (all points train, no validation) when val_fraction is 0 or some network would have no
+    validation point. Its own generator (seed, 1), so the mini-batch draws do not depend on the split."""
+    n_val = [int(np.floor(val_fraction * n_a)) for n_a in n_points]
+    if val_fraction <= 0 or min(n_val) < 1 or any(n_a - v < 1 for n_a, v in zip(n_points, n_val)):
+        return None, []
+    rng = np.random.default_rng([seed, 1])
+    perms = [rng.permutation(n_a) for n_a in n_points]
+    return [p[v:] for p, v in zip(perms, n_val)], [p[:v] for p, v in zip(perms, n_val)]
+
+
+def _padded(xs: Sequence[np.ndarray], ys: Sequence[np.ndarray], mx: np.ndarray, sx: np.ndarray, my: np.ndarray,
+            sy: np.ndarray, idx: Sequence[np.ndarray] | None) -> tuple[torch.Tensor, torch.Tensor, np.ndarray]:
+    """Standardised points idx[a] of every network, zero-padded to (A, N_max, ·) float32, and the counts."""
+    parts = list(zip(xs, ys)) if idx is None else [(x[i], y[i]) for x, y, i in zip(xs, ys, idx)]
+    n_points = np.array([len(x) for x, _ in parts])
+    n_max = int(n_points.max())
+    xs_t = torch.zeros(len(parts), n_max, xs[0].shape[1])
+    ys_t = torch.zeros(len(parts), n_max, ys[0].shape[1])
+    for a, (x, y) in enumerate(parts):  # the batch indices never reach the padding
+        xs_t[a, : n_points[a]] = torch.as_tensor((x - mx[a]) / sx[a], dtype=torch.float32)
+        ys_t[a, : n_points[a]] = torch.as_tensor((y - my[a]) / sy[a], dtype=torch.float32)
+    return xs_t, ys_t, n_points
+
+
 def _run_steps(layers: list[tuple[torch.Tensor, torch.Tensor]], opt: torch.optim.Optimizer,
                xs_t: torch.Tensor, ys_t: torch.Tensor, batches_t: torch.Tensor, lr: float, n_nets: int,
-               report_every: int, progress: ProgressCallback | None) -> None:
+               epochs: int, progress: ProgressCallback | None,
+               val: tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor] | None, patience: int) -> None:
+    """The Adam steps, epoch by epoch; with ``val`` (inputs, targets, mask, 1/count) early stopping as in
+    :func:`train_networks`, leaving each network's best-validation weights in ``layers``."""
     arange_a = torch.arange(n_nets)[:, None]
     steps = batches_t.shape[0]
-    for step in range(steps):
-        idx = batches_t[step]  # (A, B)
-        xb = xs_t[arange_a, idx]
-        yb = ys_t[arange_a, idx]
-        pred = _batched_forward(layers, xb)
-        # Sum over actions of per-action MSE: independent gradients per action (module docstring).
-        loss = ((pred - yb) ** 2).mean(dim=(1, 2)).sum()
-        opt.zero_grad(set_to_none=True)
-        loss.backward()
-        # Cosine decay of the step size from lr to lr/100: the late small steps settle the network
-        # near the noise-level MSE instead of rattling around it.
-        for group in opt.param_groups:
-            group["lr"] = lr * (0.01 + 0.99 * 0.5 * (1.0 + np.cos(np.pi * step / steps)))
-        opt.step()
-        if progress is not None and (step + 1) % report_every == 0:
-            progress(f"network pretraining: step {step + 1}/{steps}, mean loss {loss.item() / n_nets:.3g}",
-                     step + 1, steps)
+    per_epoch = steps // epochs
+    report_every = max(1, epochs // 5)
+    best_loss = torch.full((n_nets,), float("inf"))
+    best = [(w.detach().clone(), b.detach().clone()) for w, b in layers]
+    since_best = torch.zeros(n_nets, dtype=torch.int64)
+    best_epoch = torch.zeros(n_nets, dtype=torch.int64)
+    for epoch in range(epochs):
+        for step in range(epoch * per_epoch, (epoch + 1) * per_epoch):
+            idx = batches_t[step]  # (A, B)
+            xb = xs_t[arange_a, idx]
+            yb = ys_t[arange_a, idx]
+            pred = _batched_forward(layers, xb)
+            # Sum over actions of per-action MSE: independent gradients per action (module docstring).
+            loss = ((pred - yb) ** 2).mean(dim=(1, 2)).sum()
+            opt.zero_grad(set_to_none=True)
+            loss.backward()
+            # Cosine decay of the step size from lr to lr/100: the late small steps settle the network
+            # near the noise-level MSE instead of rattling around it.
+            for group in opt.param_groups:
+                group["lr"] = lr * (0.01 + 0.99 * 0.5 * (1.0 + np.cos(np.pi * step / steps)))
+            opt.step()
+        stop = False
+        if val is not None:
+            xv, yv, mask, inv_count = val
+            with torch.no_grad():
+                v = (((_batched_forward(layers, xv) - yv) ** 2) * mask).sum(dim=(1, 2)) * inv_count
+                better = v < best_loss
+                best_loss = torch.where(better, v, best_loss)
+                since_best = torch.where(better, 0, since_best + 1)
+                best_epoch = torch.where(better, epoch + 1, best_epoch)
+                for (w, b), (bw, bb) in zip(layers, best):
+                    bw[better] = w[better]
+                    bb[better] = b[better]
+            stop = bool(torch.all(since_best >= patience))
+        if progress is not None and ((epoch + 1) % report_every == 0 or stop or epoch + 1 == epochs):
+            msg = f"network pretraining: epoch {epoch + 1}/{epochs}, mean loss {loss.item() / n_nets:.3g}"
+            if val is not None:
+                msg += f", validation {best_loss.mean().item():.3g} (best)"
+            progress(msg, epoch + 1, epochs)
+        if stop:
+            if progress is not None:
+                progress(f"network pretraining: stopped after epoch {epoch + 1}/{epochs}: no network improved "
+                         f"its validation loss for {patience} epochs (best epochs "
+                         f"{int(best_epoch.min())}-{int(best_epoch.max())})", epochs, epochs)
+            break
+    if val is not None:
+        with torch.no_grad():
+            for (w, b), (bw, bb) in zip(layers, best):
+                w.copy_(bw)
+                b.copy_(bb)
 
 
 def _frozen_sequential(affine: Sequence[tuple[torch.Tensor, torch.Tensor]]) -> nn.Sequential:
@@ -255,7 +330,8 @@ def with_linear_part(mlp: nn.Sequential, C: np.ndarray, d: np.ndarray, lo: np.nd
 def train_networks_per_output(xs: Sequence[np.ndarray], ys: Sequence[np.ndarray], hidden: Sequence[int],
                               epochs: int, batch_size: int, lr: float, seed: int,
                               progress: ProgressCallback | None = None,
-                              linear_part: bool = False) -> tuple[list[nn.Sequential], np.ndarray]:
+                              linear_part: bool = False, val_fraction: float = 0.0, patience: int = 10
+                              ) -> tuple[list[nn.Sequential], np.ndarray]:
     """One MLP n -> hidden -> 1 per action *and output* j (all A·n trained at once, as in train_networks),
     each action's n networks then joined into one block-diagonal network n -> n·hidden -> n.
 
@@ -276,7 +352,7 @@ def train_networks_per_output(xs: Sequence[np.ndarray], ys: Sequence[np.ndarray]
     n_y = ys[0].shape[1]
     nets, mse = train_networks([x for x in xs for _ in range(n_y)],
                                [y[:, [j]] for y in ys for j in range(n_y)],
-                               hidden, epochs, batch_size, lr, seed, progress, linear_part)
+                               hidden, epochs, batch_size, lr, seed, progress, linear_part, val_fraction, patience)
     joined = [block_diagonal(nets[a * n_y : (a + 1) * n_y]) for a in range(n_act)]
     return joined, mse.reshape(n_act, n_y)
 
