@@ -75,11 +75,12 @@ class ModelConfig:
     batch_size: int = 64
     lr: float = 1e-3
     # Early stopping of the network pre-training (learning/networks.py: train_networks): this share of each
-    # network's points is held out, and each network keeps the weights of its best epoch on it; training ends
-    # once no network has improved for `patience` epochs. With noisy targets the networks fit the noise after
-    # their best epoch (Dubins: best near epoch 20 of 150), so this is faster and as accurate (BENCHMARKS.md,
-    # learning speed). 0: no hold-out, all `epochs` epochs on all points (the behaviour before issue 16).
-    val_fraction: float = 0.1
+    # network's points is held out; each network keeps its best epoch on it, and once none has improved for
+    # `patience` epochs the step size is annealed over `patience` more and training ends. Pays where data are
+    # plentiful (Dubins, 10,000 points per action: learning ≈ 3x faster, same accuracy; BENCHMARKS.md,
+    # learning speed); with 1,000 points (sys2d) the networks never stop early and the 10 % held out cost
+    # err_mu 13-18 %, so the default is 0: no hold-out, all `epochs` epochs on all points.
+    val_fraction: float = 0.0
     patience: int = 10
     gp_steps: int = 150  # Adam steps on the exact marginal likelihood
     gp_lr: float = 0.1

@@ -1,11 +1,10 @@
-"""Exact GPs: hyper-parameters by marginal likelihood (gpytorch), posterior arrays in float64 (numpy).
+"""Exact GPs: hyper-parameters by marginal likelihood, posterior arrays in float64 (numpy).
 
 Every (action, output dimension) pair is one independent GP with zero mean and the scaled
 squared-exponential kernel k(z, z') = s2 exp(-|z - z'|^2 / (2 l^2)), one isotropic lengthscale l, on
 kernel inputs z (raw states or network outputs, see posterior.py). Targets are standardised per GP,
 t = (y - out_shift) / out_scale. All GPs that share a training-set size are trained together as one
-gpytorch *batch* GP (batch_shape = number of GPs); the batch loss is the sum of the independent negative
-marginal log-likelihoods
+*batch* (B GPs); the batch loss is the sum of the independent negative marginal log-likelihoods
 
     -log p(t | Z) = 1/2 t^T (K + s_n I)^{-1} t + 1/2 log det(K + s_n I) + m/2 log 2 pi,
 
@@ -13,8 +12,12 @@ so each GP's gradient is its own. The likelihood noise s_n starts at the known n
 standardised units, noise_var / out_scale^2 (docs/calibration.md: initialising it there is what keeps the
 fit from explaining the data as noise).
 
-After training, alpha = (K + s_n I)^{-1} t and L = chol(K + s_n I) are recomputed here in float64 from
-the trained (l, s2, s_n), so the stored posterior does not depend on gpytorch's internals.
+The fit is the one a gpytorch batch ExactGP with ExactMarginalLogLikelihood and Adam performs
+(:func:`make_batch_gp` builds that model; tests/learning/test_gp.py checks loss, gradient and the whole
+trajectory against it), computed with the closed-form gradient instead of autograd through the Cholesky
+factorisation: the Dubins fit (21 GPs of 400 points, 150 steps) went from 54 s to ≈ 20 s (BENCHMARKS.md,
+learning speed). After training, alpha = (K + s_n I)^{-1} t and L = chol(K + s_n I) are recomputed here in
+float64 from the trained (l, s2, s_n), so the stored posterior does not depend on the fit's internals.
 """
 
 from __future__ import annotations
@@ -190,13 +193,6 @@ def _safe_cholesky(a: torch.Tensor) -> torch.Tensor:
             return chol
     raise np.linalg.LinAlgError(f"GP hyper-parameter fit: kernel matrix not positive definite even with "
                                 f"jitter {added:.1e} on the diagonal")
-
-
-def hypers_of(model: _BatchExactGP, likelihood: gpytorch.likelihoods.GaussianLikelihood) -> list[GPHyper]:
-    ls = model.covar_module.base_kernel.lengthscale.detach().reshape(-1).numpy()
-    s2 = model.covar_module.outputscale.detach().reshape(-1).numpy()
-    noise = likelihood.noise.detach().reshape(-1).numpy()
-    return [GPHyper(float(a), float(b), float(c)) for a, b, c in zip(ls, s2, noise)]
 
 
 def se_kernel(z1: np.ndarray, z2: np.ndarray, lengthscale: float, outputscale: float) -> np.ndarray:

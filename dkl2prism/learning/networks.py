@@ -91,12 +91,14 @@ def train_networks(xs: Sequence[np.ndarray], ys: Sequence[np.ndarray], hidden: S
 
     ``val_fraction`` > 0: early stopping. That share of each network's points (a seeded random split) is
     held out, the network trains on the rest, and after every epoch its validation MSE is measured; each
-    network keeps the weights of its best validation epoch, and training stops once every network has gone
-    ``patience`` epochs without a new best (``epochs`` is then only the limit; the step-size schedule is
-    still the one of ``epochs`` epochs). Why: with noisy targets the networks reach their best held-out
-    error early and then fit the noise (Dubins: best near epoch 20 of 150, the error to the true f 1.7
-    times larger at epoch 150; BENCHMARKS.md, learning speed), so stopping there is both faster and no
-    less accurate. The returned MSE is still on all points. ``val_fraction`` = 0: all points, all epochs.
+    network keeps the weights of its best validation epoch. Once no network has improved for ``patience``
+    epochs, every network goes back to its best weights and the step size is annealed (cosine, from the
+    current one to lr/100) over ``patience`` more epochs, still keeping each network's best validation
+    weights; ``epochs`` is then only the limit. Why: with plenty of noisy data the networks reach their
+    best held-out error long before the schedule ends (Dubins: best epochs 9-30 of 150) and the rest of
+    the epochs mostly fit noise, while the final small steps are what keeps the maximum error low, hence the
+    short annealing phase (BENCHMARKS.md, learning speed). The returned MSE is still on all points.
+    ``val_fraction`` = 0: all points, the full schedule of ``epochs`` epochs (as before early stopping).
     """
     if linear_part:
         fits = [_linear_fit(x, y) for x, y in zip(xs, ys)]
@@ -128,14 +130,14 @@ def train_networks(xs: Sequence[np.ndarray], ys: Sequence[np.ndarray], hidden: S
     opt = torch.optim.Adam(params, lr=lr, fused=True)
     batches, b = _epoch_batches(n_points, batch_size, epochs, rng)
     batches_t = torch.as_tensor(batches)
-    val = None
+    val_t = None
     if val_idx:
         xv, yv, n_val = _padded(xs, ys, mx, sx, my, sy, val_idx)
         # mask (A, N_val_max, 1) of the real points, and 1 / (points * outputs) per network for the mean
         mask = (torch.arange(xv.shape[1])[None, :] < torch.as_tensor(n_val)[:, None]).unsqueeze(-1)
-        val = (xv, yv, mask.to(torch.float32), torch.as_tensor(1.0 / (n_val * n_y), dtype=torch.float32))
+        val_t = (xv, yv, mask.to(torch.float32), torch.as_tensor(1.0 / (n_val * n_y), dtype=torch.float32))
     with single_threaded():  # tiny batched matmuls: see threads.py
-        _run_steps(layers, opt, xs_t, ys_t, batches_t, lr, n_nets, epochs, progress, val, patience)
+        _run_steps(layers, opt, xs_t, ys_t, batches_t, lr, n_nets, epochs, progress, val_t, patience)
 
     nets = [_fold_into_sequential(layers, a, mx[a], sx[a], my[a], sy[a]) for a in range(n_nets)]
     mse = np.stack([
@@ -175,8 +177,8 @@ def _run_steps(layers: list[tuple[torch.Tensor, torch.Tensor]], opt: torch.optim
                xs_t: torch.Tensor, ys_t: torch.Tensor, batches_t: torch.Tensor, lr: float, n_nets: int,
                epochs: int, progress: ProgressCallback | None,
                val: tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor] | None, patience: int) -> None:
-    """The Adam steps, epoch by epoch; with ``val`` (inputs, targets, mask, 1/count) early stopping as in
-    :func:`train_networks`, leaving each network's best-validation weights in ``layers``."""
+    """The Adam steps, epoch by epoch; with ``val`` (inputs, targets, mask, 1/count) early stopping and
+    annealing as in :func:`train_networks`, leaving each network's best-validation weights in ``layers``."""
     arange_a = torch.arange(n_nets)[:, None]
     steps = batches_t.shape[0]
     per_epoch = steps // epochs
@@ -185,7 +187,10 @@ def _run_steps(layers: list[tuple[torch.Tensor, torch.Tensor]], opt: torch.optim
     best = [(w.detach().clone(), b.detach().clone()) for w, b in layers]
     since_best = torch.zeros(n_nets, dtype=torch.int64)
     best_epoch = torch.zeros(n_nets, dtype=torch.int64)
-    for epoch in range(epochs):
+    anneal_from = None  # (first epoch, step size then) of the final annealing phase, once it has begun
+    end = epochs
+    epoch = 0
+    while epoch < end:
         for step in range(epoch * per_epoch, (epoch + 1) * per_epoch):
             idx = batches_t[step]  # (A, B)
             xb = xs_t[arange_a, idx]
@@ -196,9 +201,16 @@ def _run_steps(layers: list[tuple[torch.Tensor, torch.Tensor]], opt: torch.optim
             opt.zero_grad(set_to_none=True)
             loss.backward()
             # Cosine decay of the step size from lr to lr/100: the late small steps settle the network
-            # near the noise-level MSE instead of rattling around it.
+            # near the noise-level MSE instead of rattling around it. After early stopping the same
+            # decay is compressed into the annealing phase: from the step size reached to lr/100.
+            if anneal_from is None:
+                rate = lr * (0.01 + 0.99 * 0.5 * (1.0 + np.cos(np.pi * step / steps)))
+            else:
+                e0, lr0 = anneal_from
+                frac = (step - e0 * per_epoch) / (patience * per_epoch)
+                rate = 0.01 * lr + (lr0 - 0.01 * lr) * 0.5 * (1.0 + np.cos(np.pi * frac))
             for group in opt.param_groups:
-                group["lr"] = lr * (0.01 + 0.99 * 0.5 * (1.0 + np.cos(np.pi * step / steps)))
+                group["lr"] = rate
             opt.step()
         stop = False
         if val is not None:
@@ -212,18 +224,28 @@ def _run_steps(layers: list[tuple[torch.Tensor, torch.Tensor]], opt: torch.optim
                 for (w, b), (bw, bb) in zip(layers, best):
                     bw[better] = w[better]
                     bb[better] = b[better]
-            stop = bool(torch.all(since_best >= patience))
-        if progress is not None and ((epoch + 1) % report_every == 0 or stop or epoch + 1 == epochs):
+            stop = anneal_from is None and bool(torch.all(since_best >= patience))
+        if progress is not None and ((epoch + 1) % report_every == 0 or stop or epoch + 1 == end):
             msg = f"network pretraining: epoch {epoch + 1}/{epochs}, mean loss {loss.item() / n_nets:.3g}"
             if val is not None:
                 msg += f", validation {best_loss.mean().item():.3g} (best)"
             progress(msg, epoch + 1, epochs)
-        if stop:
+        epoch += 1
+        if stop and epoch + patience < epochs:
+            # No network improves at this step size: anneal. Back to each network's best weights, then
+            # `patience` more epochs with the step size decaying (cosine) from the current one to lr/100,
+            # which is what the full schedule's last epochs do (they smooth the fit where the data are
+            # sparse: the maximum error, not the mean, is what stopping without them costs).
+            with torch.no_grad():
+                for (w, b), (bw, bb) in zip(layers, best):
+                    w.copy_(bw)
+                    b.copy_(bb)
+            anneal_from = (epoch, float(opt.param_groups[0]["lr"]))
+            end = epoch + patience
             if progress is not None:
-                progress(f"network pretraining: stopped after epoch {epoch + 1}/{epochs}: no network improved "
-                         f"its validation loss for {patience} epochs (best epochs "
-                         f"{int(best_epoch.min())}-{int(best_epoch.max())})", epochs, epochs)
-            break
+                progress(f"network pretraining: no network improved its validation loss for {patience} epochs "
+                         f"after epoch {epoch}/{epochs} (best epochs {int(best_epoch.min())}-"
+                         f"{int(best_epoch.max())}); annealing the step size over {patience} more", epoch, epochs)
     if val is not None:
         with torch.no_grad():
             for (w, b), (bw, bb) in zip(layers, best):

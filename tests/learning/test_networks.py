@@ -193,3 +193,87 @@ def test_linear_part_training_recovers_a_linear_map():
         assert mse[0, 0] < 1e-3 and mse[0, 1] < 0.004, (trainer.__name__, mse)
     with pytest.raises(ValueError, match="with_linear_part"):
         with_linear_part(_random_net([3, 4, 1], 0), np.ones((2, 3)), np.zeros(2), np.zeros(3), np.ones(3))
+
+
+# --------------------------------------------------------------------------------------------------
+# Early stopping (model.val_fraction, model.patience)
+
+
+def _noisy_sine(seed: int, n: int = 600):
+    rng = np.random.default_rng(seed)
+    x = rng.uniform(-1, 1, size=(n, 1))
+    return x, np.sin(3 * x) + 0.3 * rng.normal(size=(n, 1))
+
+
+def test_early_stopping_stops_keeps_best_weights_and_is_deterministic():
+    xs, ys = zip(*(_noisy_sine(s) for s in (0, 1)))
+    msgs: list[str] = []
+    nets, mse = train_networks(list(xs), list(ys), (64, 64), epochs=400, batch_size=32, lr=3e-3, seed=0,
+                               progress=lambda m, *_: msgs.append(m), val_fraction=0.2, patience=5)
+    stop = [m for m in msgs if "annealing the step size over 5 more" in m]
+    assert len(stop) == 1
+    last = int(msgs[-1].split("epoch ")[1].split("/")[0])  # stopping epoch + the 5 annealing epochs
+    assert last == int(stop[0].split("after epoch ")[1].split("/")[0]) + 5 < 400
+    # the kept weights are each network's best on its validation points: no later epoch beats them there
+    again, mse2 = train_networks(list(xs), list(ys), (64, 64), epochs=400, batch_size=32, lr=3e-3, seed=0,
+                                 val_fraction=0.2, patience=5)
+    x = np.linspace(-1, 1, 50)[:, None]
+    for a, b in zip(nets, again):
+        assert torch.equal(a(torch.as_tensor(x)), b(torch.as_tensor(x)))
+    assert np.array_equal(mse, mse2) and mse.shape == (2, 1)
+    # close to the noise-free sine (noise variance 0.09): stopping did not leave it under-trained
+    for net in nets:
+        err = net(torch.as_tensor(x)).detach().numpy() - np.sin(3 * x)
+        assert np.sqrt(np.mean(err**2)) < 0.1
+
+
+def test_best_epoch_weights_are_restored():
+    """With patience 1 training anneals right after the first epoch that does not improve, for one epoch;
+    the weights returned must be those of the best epoch, i.e. their validation loss is the best reported."""
+    from dkl2prism.learning.networks import _validation_split
+
+    x, y = _noisy_sine(2, 400)
+    msgs: list[str] = []
+    nets, _ = train_networks([x], [y], (32,), epochs=200, batch_size=16, lr=1e-2, seed=3,
+                             progress=lambda m, *_: msgs.append(m), val_fraction=0.25, patience=1)
+    best = float([m for m in msgs if "validation" in m][-1].split("validation ")[1].split(" ")[0])
+    _, val_idx = _validation_split([400], 0.25, 3)
+    xv, yv = x[val_idx[0]], y[val_idx[0]]
+    # validation MSE in standardised units, as training reports it (targets scaled by their std on all points)
+    pred = nets[0](torch.as_tensor(xv)).detach().numpy()
+    assert np.mean((pred - yv) ** 2) / y.std() ** 2 == pytest.approx(best, rel=1e-2)
+
+
+def test_validation_split_is_seeded_and_disjoint():
+    from dkl2prism.learning.networks import _validation_split
+
+    tr, va = _validation_split([100, 37], 0.1, seed=4)
+    tr2, va2 = _validation_split([100, 37], 0.1, seed=4)
+    assert all(np.array_equal(a, b) for a, b in zip(tr + va, tr2 + va2))
+    assert [len(v) for v in va] == [10, 3] and [len(t) for t in tr] == [90, 34]
+    assert all(set(t).isdisjoint(v) and len(set(t) | set(v)) == n for t, v, n in zip(tr, va, [100, 37]))
+    assert _validation_split([100, 5], 0.1, seed=4) == (None, [])  # 5 points: no validation point
+    assert _validation_split([100], 0.0, seed=4) == (None, [])
+
+
+def test_no_early_stopping_is_the_full_schedule():
+    """val_fraction = 0 trains on all points for all epochs (the behaviour before early stopping)."""
+    x, y = _noisy_sine(5, 200)
+    msgs: list[str] = []
+    train_networks([x], [y], (8,), epochs=12, batch_size=50, lr=1e-2, seed=0,
+                   progress=lambda m, *_: msgs.append(m), val_fraction=0.0)
+    assert not any("annealing" in m or "validation" in m for m in msgs) and "epoch 12/12" in msgs[-1]
+
+
+@pytest.mark.parametrize(("field", "value", "message"), [
+    ("val_fraction", 1.0, r"model.val_fraction .* must be in \[0, 1\), got 1.0"),
+    ("val_fraction", -0.1, r"model.val_fraction .* must be in \[0, 1\)"),
+    ("patience", 0, r"model.patience .* must be at least 1, got 0"),
+])
+def test_early_stopping_settings_are_checked(field, value, message):
+    with pytest.raises(ConfigError, match=message):
+        ModelConfig(**{field: value})
+    raw = {"name": "t", "system": "sys2d", "formula": "F(a)", "regions": {"a": [[[1.0, 2.0], [1.0, 2.0]]]},
+           "model": {field: value}}
+    with pytest.raises(ConfigError, match=message):
+        task_from_dict(raw, ROOT / "specs" / "t.toml")
