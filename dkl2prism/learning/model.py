@@ -41,6 +41,7 @@ from dkl2prism.learning.calibration import CalibrationRecord, calibrate_action, 
 from dkl2prism.learning.gp import GPHyper, group_by_size, posterior_arrays, stable_hyper, train_batch_gp
 from dkl2prism.learning.networks import build_sequential, layer_sizes, train_networks, train_networks_per_output
 from dkl2prism.learning.posterior import ActionPosterior, DimPosterior, network_forward
+from dkl2prism.learning.threads import single_threaded
 from dkl2prism.report import ProgressCallback
 from dkl2prism.systems import System
 
@@ -252,15 +253,17 @@ def train_model(model_cfg: ModelConfig, system: System, d_a: Dataset, d_pred: Da
         torch.manual_seed(seed)
         hs = train_batch_gp(np.stack([z_all[i] for i in idx]), np.stack([t_all[i] for i in idx]),
                             noise_init[idx], model_cfg.gp_steps, model_cfg.gp_lr)
-        for i, h in zip(idx, hs):
-            hypers[i] = stable_hyper(z_all[i], h)
+        with single_threaded():  # scipy's Cholesky factors, one per GP: see threads.py
+            for i, h in zip(idx, hs):
+                hypers[i] = stable_hyper(z_all[i], h)
 
     actions_raw = []
     for a in range(n_act):
         dims = []
         for j in range(n):
             i = a * n + j
-            alpha, chol = posterior_arrays(z_all[i], t_all[i], hypers[i])
+            with single_threaded():  # see threads.py
+                alpha, chol = posterior_arrays(z_all[i], t_all[i], hypers[i])
             dims.append(DimPosterior(
                 kernel_input=kin, dim=j, z_train=z_all[i], alpha=alpha, chol=chol,
                 lengthscale=hypers[i].lengthscale, outputscale=hypers[i].outputscale, noise=hypers[i].noise,
@@ -280,7 +283,8 @@ def train_model(model_cfg: ModelConfig, system: System, d_a: Dataset, d_pred: Da
     n_hold = np.zeros(n_act, dtype=np.int64)
     for a in range(n_act):
         xh, yh = d_hold.for_action(a)
-        mu, var = actions_raw[a].predict(xh)
+        with single_threaded():  # see threads.py
+            mu, var = actions_raw[a].predict(xh)
         cal = calibrate_action(yh - mu, var, nv, rng)
         n_hold[a] = len(xh)
         cov_raw[a] = cal.coverage_raw
