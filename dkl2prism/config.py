@@ -77,7 +77,7 @@ class ModelConfig:
     # Early stopping of the network pre-training (learning/networks.py: train_networks): this share of each
     # network's points is held out; each network keeps its best epoch on it, and once none has improved for
     # `patience` epochs the step size is annealed over `patience` more and training ends. Pays where data are
-    # plentiful (Dubins, 10,000 points per action: learning ≈ 3x faster, same accuracy; BENCHMARKS.md,
+    # plentiful (Dubins, 10,000 points per action: pre-training 47 → 17 s, err_mu within 10 %; BENCHMARKS.md,
     # learning speed); with 1,000 points (sys2d) the networks never stop early and the 10 % held out cost
     # err_mu 13-18 %, so the default is 0: no hold-out, all `epochs` epochs on all points.
     val_fraction: float = 0.0
