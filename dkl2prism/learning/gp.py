@@ -16,8 +16,9 @@ The fit is the one a gpytorch batch ExactGP with ExactMarginalLogLikelihood and 
 (:func:`make_batch_gp` builds that model; tests/learning/test_gp.py checks loss, gradient and the whole
 trajectory against it), computed with the closed-form gradient instead of autograd through the Cholesky
 factorisation: the Dubins fit (21 GPs of 400 points, 150 steps) took 22.5 s against gpytorch's 65.6 s, one
-after the other under load 3.5 (BENCHMARKS.md, learning speed). After training, alpha = (K + s_n I)^{-1} t and L = chol(K + s_n I) are recomputed here in
-float64 from the trained (l, s2, s_n), so the stored posterior does not depend on the fit's internals.
+after the other under load 3.5 (BENCHMARKS.md, learning speed). After training, alpha = (K + s_n I)^{-1} t
+and L = chol(K + s_n I) are recomputed here in float64 from the trained (l, s2, s_n), so the stored
+posterior does not depend on the fit's internals.
 """
 
 from __future__ import annotations
