@@ -66,7 +66,13 @@ SERIAL = SerialExecutor()
 
 def _run_chunk(fn: Callable[[Any, Any], Any], shared: Any, chunk: Any) -> Any:
     """A chunk on a worker. The bound code sets torch and BLAS to one thread itself (crown.py, posterior.py),
-    as in the serial path; the worker processes have one thread each, so this is the whole machine's share."""
+    as in the serial path; the worker processes have one thread each, so this is the whole machine's share.
+    The worker keeps freed memory for reuse as the driver does (tuning.py; once per process): without it,
+    and with the trim threshold of 64 KiB that Dask's nanny sets, the relaxation of 102,400 Dubins cells took
+    126 s on one worker against 35 s in the driver (page faults on every large temporary)."""
+    from dkl2prism.tuning import keep_freed_memory_for_reuse
+
+    keep_freed_memory_for_reuse()
     return fn(shared, chunk)
 
 
