@@ -330,19 +330,19 @@ def _explain(run_dir: Path, rep: Reporter, json_path: Path | None, plots: bool) 
     """`dkl2prism explain`: the decomposition of the run's Q^?, printed and written beside the run (under its lock)."""
     from dkl2prism.explain import explain_run, render
     from dkl2prism.io.atomic import write_json
-    from dkl2prism.io.rundir import RunDir, run_dir_lock
+    from dkl2prism.io.rundir import run_dir_lock
+    from dkl2prism.runner import load_run
 
-    RunDir.open(run_dir)  # a directory that is no finished run: its error before anything is printed or locked
+    run = load_run(run_dir)  # a directory that is no finished run: its error before anything is printed or locked
     with run_dir_lock(run_dir), rep.stage("explain", "decomposing Q^? by cause"):
-        x = explain_run(run_dir, rep.progress("explain"))
-        write_json(run_dir / "explain.json", x.to_json())
+        x = explain_run(run_dir, rep.progress("explain"), run)
+        record = x.to_json()
+        write_json(run_dir / "explain.json", record)
         if json_path is not None:
-            write_json(json_path, x.to_json())
+            write_json(json_path, record)
         if plots:
             from dkl2prism.plots import plot_causes
-            from dkl2prism.runner import load_run
 
-            run = load_run(run_dir)
             plot_causes(run.task, run.tables, x, run_dir)
     _emit(rep, render(x))
 

@@ -269,8 +269,9 @@ def _last_stage_key(manifest: dict[str, Any], name: str, run: Path) -> str:
     return str(keys[-1])
 
 
-def explain_run(run_dir: str | Path, progress: ProgressCallback | None = None) -> Explanation:
-    """The decomposition of a finished run's last round, from its directory (nothing is written)."""
+def explain_run(run_dir: str | Path, progress: ProgressCallback | None = None, run: Any = None) -> Explanation:
+    """The decomposition of a finished run's last round, from its directory (nothing is written); ``run``: the
+    directory's :class:`~dkl2prism.runner.Run` where the caller has read it already."""
     import json
 
     from dkl2prism.bounds.artifact import PosteriorBounds
@@ -281,7 +282,7 @@ def explain_run(run_dir: str | Path, progress: ProgressCallback | None = None) -
     from dkl2prism.synthesis.stage import make_dfa
 
     d = Path(run_dir)
-    run = load_run(d)
+    run = load_run(d) if run is None else run
     rd = RunDir.open(d)
     manifest = json.loads((d / "manifest.json").read_text())
     arrays, meta = rd.load_stage("transitions", _last_stage_key(manifest, "transitions", d))
