@@ -838,10 +838,17 @@ def rebuild_after_split(
     partition's cells, arrays (n_actions, N_new, n). A row of an unsplit cell is reused (columns renumbered)
     when its box, noise and truncation are unchanged and none of its kept successors was split; every
     other row is recomputed. When the reusable rows hold less than ``min_reuse_share`` of the old
-    transitions, all rows are recomputed instead: renumbering and merging then cost more than they save
+    transitions, all rows are recomputed instead: renumbering costs more than it saves then
     (Dubins, 9,200 of 25,600 cells split: 26 % of the cells, fewer of the transitions, reusable; 13.6 s
     against 12.0 s for a fresh build).
+
+    Memory: the new rows are written in cell order, one piece of new cells at a time
+    (:func:`_rebuilt_pieces`), into arrays grown in place, so besides the old rows (the previous round's
+    IMDP, which the caller holds) the peak is the new rows plus one piece's reused and recomputed rows;
+    no second copy of the transitions is made (it was three before: the reused block, the recomputed
+    block and their merge).
     """
+    t0 = time.perf_counter()
     parent = np.asarray(parent, dtype=np.int64).reshape(-1)
     N_new, N_old, A = partition.n_cells, old.n_cells, old.n_actions
     if parent.shape != (N_new,) or (parent.size and (parent.min() < 0 or parent.max() >= N_old)):
@@ -856,67 +863,163 @@ def rebuild_after_split(
     unsplit_new = np.flatnonzero(~split_old[parent])
     new_of_old[parent[unsplit_new]] = unsplit_new
     new_of_old[N_old], new_of_old[N_old + 1] = N_new, N_new + 1
+    noise = np.asarray(noise_var, dtype=np.float64).reshape(-1)
     _check_bounds(bounds, A, N_new, partition.dim, "rebuild_after_split (the refined partition)")
-    same_setup = (
-        np.array_equal(np.asarray(noise_var, dtype=np.float64).reshape(-1), old.noise_var)
-        and float(truncation) == old.truncation
-    )
+    _check_inputs(partition, bounds, noise, N_new, float(truncation))
+    same_setup = np.array_equal(noise, old.noise_var) and float(truncation) == old.truncation
     # reusable rows: unsplit cell, same box, no kept successor split
-    row_of_entry = np.repeat(np.arange(old.n_rows), np.diff(old.row_ptr))
-    touches = np.zeros(old.n_rows, dtype=bool)
-    hit = old.col < N_old
-    hit[hit] = split_old[old.col[hit]]
-    touches[row_of_entry[hit]] = True
+    touches = _rows_touching(old, split_old)
     reuse_row = np.zeros((N_new, A), dtype=bool)
     if same_setup and unsplit_new.size:
         po = parent[unsplit_new]
         same_box = _same_bounds(old.bounds.take(po), bounds.take(unsplit_new)).T  # (cells, A)
         reuse_row[unsplit_new] = same_box & ~touches.reshape(N_old, A)[po]
     reuse_cell = reuse_row.all(axis=1)  # reuse whole cells (all actions) to keep blocks cell-aligned
-    recompute = np.flatnonzero(~reuse_cell)
     keep_new = np.flatnonzero(reuse_cell)
     row_entries = np.diff(old.row_ptr).reshape(N_old, A).sum(axis=1)
     reused_share = float(row_entries[parent[keep_new]].sum()) / max(1, old.n_transitions)
     if reused_share < min_reuse_share:
-        keep_new, recompute = keep_new[:0], np.arange(N_new)
+        reuse_cell[:] = False
+        keep_new = keep_new[:0]
+    n_recompute = N_new - keep_new.size
     if progress is not None:
         progress(f"{keep_new.size} of {N_new} cells keep their rows ({100 * reused_share:.0f} % of the "
-                 f"transitions reusable), {recompute.size} recomputed")
-    blocks: list[RowBlock] = []
-    if keep_new.size:
-        old_rows = (parent[keep_new][:, None] * A + np.arange(A)).reshape(-1)
-        cnt = np.diff(old.row_ptr)[old_rows]
-        src = np.repeat(old.row_ptr[old_rows], cnt) + (
-            np.arange(int(cnt.sum())) - np.repeat(np.cumsum(cnt) - cnt, cnt)
-        )
-        col = new_of_old[old.col[src]]
-        lo, hi = old.lo[src], old.hi[src]
-        ptr = np.concatenate([[0], np.cumsum(cnt)]).astype(np.int64)
-        # renumbering may reorder columns: restore ascending order within rows
-        rows_e = np.repeat(np.arange(cnt.size), cnt)
-        o = np.lexsort((col, rows_e))
-        blocks.append(
-            RowBlock(
-                cells=keep_new,
-                n_actions=A,
-                n_cells=N_new,
-                row_ptr=ptr,
-                col=col[o],
-                lo=lo[o],
-                hi=hi[o],
-                lump_hi=old.lump_hi[old_rows],
-                bounds=bounds.take(keep_new),
-                noise_var=old.noise_var,
-                truncation=old.truncation,
-                n_candidates=0,
-                n_dropped=0,
-                seconds=0.0,
+                 f"transitions reusable), {n_recompute} recomputed")
+    if keep_new.size == 0:
+        return build_rows(partition, None, bounds, noise, truncation, progress, executor)
+
+    counts, col, lo, hi, lump_hi = (_Growing(np.int64), _Growing(np.int64), _Growing(np.float64),
+                                    _Growing(np.float64), _Growing(np.float64))
+    n_candidates = n_dropped = 0
+    for e, piece, n_cand, n_drop in _rebuilt_pieces(old, partition, parent, new_of_old, reuse_cell, bounds,
+                                                    noise, float(truncation), executor):
+        for out, arr in zip((counts, col, lo, hi, lump_hi), piece):
+            out.append(arr)
+        del piece
+        n_candidates += n_cand
+        n_dropped += n_drop
+        if col.size > MAX_TRANSITIONS:
+            raise ImdpError(
+                f"the refined abstraction would have more than {MAX_TRANSITIONS:,} transitions ({col.size:,} after "
+                f"{e:,} of {N_new:,} cells; about 16 GB for the product and Storm); refine fewer cells per round "
+                "(--refine-count)"
             )
-        )
-    if recompute.size:
-        blocks.append(build_rows(partition, recompute, bounds.take(recompute), noise_var, truncation, progress,
-                                 executor))
-    return merge_blocks(blocks)
+        if progress is not None:
+            progress(f"transition rows {e * A}/{N_new * A} ({100.0 * e / max(N_new, 1):.0f} %)", e * A, N_new * A)
+    return RowBlock(
+        cells=np.arange(N_new, dtype=np.int64),
+        n_actions=A,
+        n_cells=N_new,
+        row_ptr=np.concatenate([[0], np.cumsum(counts.array())]).astype(np.int64),
+        col=col.array(),
+        lo=lo.array(),
+        hi=hi.array(),
+        lump_hi=lump_hi.array(),
+        bounds=bounds,
+        noise_var=noise,
+        truncation=float(truncation),
+        n_candidates=n_candidates,
+        n_dropped=n_dropped,
+        seconds=time.perf_counter() - t0,
+    )
+
+
+def _rows_touching(old: RowBlock, split_old: np.ndarray, entries_per_slice: int = 1 << 22) -> np.ndarray:
+    """(old rows,) bool: whether the row has a kept successor among the split cells. Computed over slices
+    of rows of about ``entries_per_slice`` entries, so that no temporary is as long as the transitions."""
+    N_old = old.n_cells
+    R = old.n_rows
+    touches = np.zeros(R, dtype=bool)
+    ptr = old.row_ptr
+    r0 = 0
+    while r0 < R:
+        r1 = int(np.searchsorted(ptr, ptr[r0] + entries_per_slice, side="right")) - 1
+        r1 = min(R, max(r1, r0 + 1))
+        e0, e1 = int(ptr[r0]), int(ptr[r1])
+        c = old.col[e0:e1]
+        hit = c < N_old
+        hit[hit] = split_old[c[hit]]
+        nonempty = np.flatnonzero(np.diff(ptr[r0:r1 + 1]) > 0)
+        if nonempty.size:  # each non-empty row's segment runs to the next non-empty row's start: its own end
+            touches[r0 + nonempty] = np.logical_or.reduceat(hit, ptr[r0 + nonempty] - e0)
+        r0 = r1
+    return touches
+
+
+def _rebuilt_pieces(
+    old: RowBlock,
+    partition: Partition,
+    parent: np.ndarray,
+    new_of_old: np.ndarray,
+    reuse_cell: np.ndarray,
+    bounds: PosteriorBounds,
+    noise: np.ndarray,
+    truncation: float,
+    executor: Executor | None,
+):
+    """The new rows in cell order, one piece of new cells (chunk_ranges: fixed, whatever the executor) at a
+    time: (cells done, (counts, col, lo, hi, lump_hi), candidates, dropped). A piece's recomputed cells are
+    one chunk of :func:`_rows_of_cells` (through ``executor``, so Dask workers compute them while the driver
+    copies), its reused cells are the old rows renumbered; the two are interleaved by cell."""
+    N_new, A = partition.n_cells, old.n_actions
+    pieces = chunk_ranges(N_new)
+    recompute = np.flatnonzero(~reuse_cell)
+    shared = _RowsShared(_grid_index(partition), N_new, noise, truncation, recompute.size * A)
+    rc_of_piece = [(int(np.searchsorted(recompute, s)), int(np.searchsorted(recompute, e))) for s, e in pieces]
+    tasks = ((i0 * A, bounds.take(recompute[i0:i1])) for i0, i1 in rc_of_piece if i1 > i0)
+    computed = iter((executor or SERIAL).map(_rows_of_cells, tasks, shared))
+    for (s, e), (i0, i1) in zip(pieces, rc_of_piece):
+        cells = np.arange(s, e, dtype=np.int64)
+        kept = cells[reuse_cell[s:e]]
+        reused = _renumbered_rows(old, parent[kept], new_of_old)
+        if i1 > i0:
+            fresh, n_cand, n_drop = next(computed)
+        else:
+            fresh, n_cand, n_drop = _no_rows(), 0, 0
+        yield e, _interleaved(reuse_cell[s:e], reused, fresh, A), n_cand, n_drop
+
+
+def _no_rows() -> tuple[np.ndarray, ...]:
+    i, f = np.zeros(0, dtype=np.int64), np.zeros(0)
+    return i, i, f, f, f
+
+
+def _renumbered_rows(old: RowBlock, old_cells: np.ndarray, new_of_old: np.ndarray) -> tuple[np.ndarray, ...]:
+    """The old rows of ``old_cells`` (unsplit, reusable) with their columns renumbered to the new partition,
+    columns ascending within each row again: (counts, col, lo, hi, lump_hi) in (cell, action) row order."""
+    A = old.n_actions
+    old_rows = (old_cells[:, None] * A + np.arange(A)).reshape(-1)
+    cnt = np.diff(old.row_ptr)[old_rows]
+    src = np.repeat(old.row_ptr[old_rows], cnt) + (
+        np.arange(int(cnt.sum())) - np.repeat(np.cumsum(cnt) - cnt, cnt)
+    )
+    col = new_of_old[old.col[src]]
+    # renumbering may reorder columns (the new cells of split cells come last): restore ascending order
+    o = np.lexsort((col, np.repeat(np.arange(cnt.size), cnt)))
+    return cnt, col[o], old.lo[src[o]], old.hi[src[o]], old.lump_hi[old_rows]
+
+
+def _interleaved(is_reused: np.ndarray, reused: tuple[np.ndarray, ...], fresh: tuple[np.ndarray, ...],
+                 A: int) -> tuple[np.ndarray, ...]:
+    """Rows of consecutive cells in cell order from the reused cells' rows (``is_reused``) and the other
+    cells' rows, both in cell order: (counts, col, lo, hi, lump_hi)."""
+    C = is_reused.size
+    if not is_reused.any():
+        return fresh
+    if is_reused.all():
+        return reused
+    # source row of each output row: reused rows come first in the concatenation, fresh rows after them
+    n_re = int(is_reused.sum())
+    src_cell = np.empty(C, dtype=np.int64)
+    src_cell[is_reused] = np.arange(n_re)
+    src_cell[~is_reused] = n_re + np.arange(C - n_re)
+    row_src = (src_cell[:, None] * A + np.arange(A)).reshape(-1)
+    counts = np.concatenate([reused[0], fresh[0]])
+    starts = np.concatenate([[0], np.cumsum(counts)[:-1]])
+    cnt = counts[row_src]
+    src = np.repeat(starts[row_src], cnt) + (np.arange(int(cnt.sum())) - np.repeat(np.cumsum(cnt) - cnt, cnt))
+    entries = tuple(np.concatenate([r, f])[src] for r, f in zip(reused[1:4], fresh[1:4]))
+    return (cnt,) + entries + (np.concatenate([reused[4], fresh[4]])[row_src],)
 
 
 def _same_bounds(a: PosteriorBounds, b: PosteriorBounds) -> np.ndarray:

@@ -3,7 +3,9 @@
 In a refined round the rows of an unsplit cell whose box is unchanged and none of whose successors was
 split are the previous round's rows, renumbered (the same numbers a fresh build gives them,
 :func:`~dkl2prism.abstraction.rebuild_after_split`); every other row is computed. Where too little is
-reusable (below REUSE_MIN_SHARE of the transitions) every row is computed.
+reusable (below REUSE_MIN_SHARE of the transitions) every row is computed. Either way the rows are
+written, in cell order, into arrays grown in place that become the IMDP's: the driver holds the new
+transitions once, plus one chunk (and, in a refined round, the previous round's IMDP).
 """
 
 from __future__ import annotations

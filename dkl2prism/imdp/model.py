@@ -104,9 +104,8 @@ class IMDP:
             )
         starts = self.row_ptr[:-1]
         if E:
-            asc = np.diff(self.col) > 0
             asc_ok = np.ones(E, dtype=bool)
-            asc_ok[1:] = asc
+            np.greater(self.col[1:], self.col[:-1], out=asc_ok[1:])  # no int64 diff: a bool per transition
             asc_ok[starts] = True
             if not asc_ok.all():
                 e = int(np.argmax(~asc_ok))

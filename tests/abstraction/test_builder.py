@@ -290,6 +290,47 @@ def test_rows_of_imdp_round_trip_and_rebuild_from_a_stored_imdp(small_grid: Part
         rebuild_after_split(back, refined, parent, boxes, noise, 1e-6)  # the old partition's bounds
 
 
+def test_rebuild_writes_the_same_rows_whatever_the_pieces(small_grid: Partition,
+                                                          monkeypatch: pytest.MonkeyPatch) -> None:
+    """The rebuild streams the new rows piece by piece of new cells (reused and recomputed cells
+    interleaved in each piece); the rows do not depend on the piece size: pieces of 1 cell (all reused or all
+    recomputed), of a few cells (mixed) and one piece of everything give the same arrays, and every reused row
+    is the old row renumbered."""
+    from dkl2prism.compute import executor as compute_executor
+
+    rng = np.random.default_rng(23)
+    boxes = made_up_boxes(small_grid, 2, rng)
+    noise = np.array([1e-3, 2e-3])
+    old = build_rows(small_grid, None, boxes, noise, 1e-6)
+    refined, parent = small_grid.split(np.array([4, 11, 12]), np.array([1, 0, 1]))
+    boxes1 = boxes.take(parent)
+    results = []
+    for size in (1, 3, 7, 4096):
+        monkeypatch.setattr(compute_executor, "CHUNK_CELLS", size)
+        results.append(rebuild_after_split(old, refined, parent, boxes1, noise, 1e-6))
+    for r in results[1:]:
+        for name in ("cells", "row_ptr", "col", "lo", "hi", "lump_hi"):
+            np.testing.assert_array_equal(getattr(r, name), getattr(results[0], name), err_msg=name)
+    new = results[-1]
+    assert new.n_candidates > 0 and np.array_equal(new.cells, np.arange(refined.n_cells))
+    assert_rows_sound(assemble_imdp(refined, new, ["a", "b"]), refined, boxes1, noise, 10, rng)
+    # an unsplit cell far from the split ones keeps its old row (columns renumbered: the same cells here)
+    unsplit = np.flatnonzero(np.bincount(parent, minlength=small_grid.n_cells) == 1)
+    reused = 0
+    for c_new in range(refined.n_cells):
+        c_old = parent[c_new]
+        if c_old not in unsplit:
+            continue
+        for a in range(2):
+            r_new, r_old = c_new * 2 + a, c_old * 2 + a
+            o0, o1 = old.row_ptr[r_old], old.row_ptr[r_old + 1]
+            n0, n1 = new.row_ptr[r_new], new.row_ptr[r_new + 1]
+            if o1 - o0 == n1 - n0 and np.array_equal(old.lo[o0:o1], new.lo[n0:n1]) \
+                    and np.array_equal(old.hi[o0:o1], new.hi[n0:n1]):
+                reused += 1
+    assert reused > 0
+
+
 def test_rebuild_recomputes_rows_whose_box_changed(small_grid: Partition) -> None:
     rng = np.random.default_rng(15)
     boxes = made_up_boxes(small_grid, 2, rng)
