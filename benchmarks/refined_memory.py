@@ -12,9 +12,12 @@ To compare two versions of the code in one command, run it once per source tree 
 directory (the stage's key includes the code, so each version computes it once)::
 
     git worktree add /tmp/oldtree <commit>
-    for tree in /tmp/oldtree .; do rm -rf /tmp/rm && mkdir /tmp/rm && cp -r runs/bench/dubins-s-dkl/{model,stages} \\
-        runs/bench/dubins-s-dkl/*.py /tmp/rm/ && PYTHONPATH=$tree .venv/bin/python benchmarks/refined_memory.py \\
-        --task specs/dubins_phi1.toml --out /tmp/rm --refine-count 4600 --round 1 --json /tmp/rm_$(basename $tree).json; done
+    for tree in /tmp/oldtree .; do rm -rf /tmp/rm && mkdir /tmp/rm && \\
+        cp -r runs/bench/dubins-s-dkl/{model,model.key,stages,dubins.py} /tmp/rm/ && \\
+        PYTHONPATH=$tree .venv/bin/python benchmarks/refined_memory.py --task specs/dubins_phi1.toml \\
+        --out /tmp/rm --refine-count 1000 --round 1 --json /tmp/rm_$(basename $tree).json; done
+
+(5D: runs/s5d4x, specs/sys5d_phi1.toml, --refine-count 5350; the copies there left out stages/transitions.)
 """
 
 from __future__ import annotations

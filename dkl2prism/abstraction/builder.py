@@ -874,7 +874,7 @@ def rebuild_after_split(
         po = parent[unsplit_new]
         same_box = _same_bounds(old.bounds.take(po), bounds.take(unsplit_new)).T  # (cells, A)
         reuse_row[unsplit_new] = same_box & ~touches.reshape(N_old, A)[po]
-    reuse_cell = reuse_row.all(axis=1)  # reuse whole cells (all actions) to keep blocks cell-aligned
+    reuse_cell: np.ndarray = np.asarray(reuse_row.all(axis=1))  # whole cells (all actions): pieces stay cell-aligned
     keep_new = np.flatnonzero(reuse_cell)
     row_entries = np.diff(old.row_ptr).reshape(N_old, A).sum(axis=1)
     reused_share = float(row_entries[parent[keep_new]].sum()) / max(1, old.n_transitions)
