@@ -152,6 +152,12 @@ class SynthesisConfig:
     # `precision`, kept as it is (its p̌, p̂, p* still certified).
     engine: SynthesisEngine = "certified"
     storm_precision: float = 1e-3  # Storm's precision for the strategy the "certified" engine starts from
+    # The "certified" engine hands Storm the product with every entry of upper bound below this lumped into
+    # "truncated" (synthesis/prune.py): Storm only picks the starting strategy; the improvement and every
+    # certificate run on the full product. 0 (the default) = Storm sees it all: on the measured products a
+    # pruned model saves part of Storm's time but its strategy needs 5-8 improvement rounds instead of 1,
+    # which costs more (BENCHMARKS.md, "A smaller model for Storm").
+    storm_prune: float = 0.0
     # Which action the strategy takes where no action guarantees anything (the robust optimum p̌* ≤ precision;
     # synthesis/storm.py: lowest_rows_where_hopeless): "storm" = the action Storm's scheduler returns; "lowest" = the
     # lowest-index action, the rule of the paper's tool (its value iteration keeps the first of tied actions).
@@ -173,6 +179,8 @@ class SynthesisConfig:
             raise ConfigError(f"synthesis.precision must be in (0, 1), got {self.precision}")
         if not 0 < self.storm_precision < 1:
             raise ConfigError(f"synthesis.storm_precision must be in (0, 1), got {self.storm_precision}")
+        if not 0 <= self.storm_prune < 1:
+            raise ConfigError(f"synthesis.storm_prune must be in [0, 1) (0 turns pruning off), got {self.storm_prune}")
 
 
 @dataclass(frozen=True)

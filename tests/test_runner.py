@@ -18,7 +18,7 @@ import numpy as np
 import pytest
 
 import dkl2prism
-from dkl2prism.config import Task, load_task
+from dkl2prism.config import SynthesisConfig, Task, load_task
 from dkl2prism.errors import Dkl2PrismError
 from dkl2prism.partition import Partition
 from dkl2prism.report import Reporter
@@ -160,6 +160,10 @@ def test_run_writes_summary_with_all_fields(tiny_run: Path) -> None:
     assert syn["certified"] is True and "strategy improvement" in syn["method"]
     assert 0.0 <= syn["optimality_gap_mean"] <= syn["optimality_gap_max"] <= 1.0
     assert syn["storm_precision"] == 1e-3 and syn["strategy_iterations"] >= 1
+    # what Storm was handed: the product's states, its (pruned) transitions and the threshold
+    assert syn["storm_model"]["states"] == s["product_states"]
+    assert syn["storm_model"]["pruned_below"] == SynthesisConfig().storm_prune
+    assert 0 < syn["storm_model"]["transitions"] and syn["storm_model"]["entries_pruned"] >= 0
 
 
 def test_run_writes_imdp_files_and_plots(tiny_run: Path) -> None:

@@ -70,7 +70,8 @@ def synthesize_round(task: Task, imdp: IMDP, dfa: Any, progress: ProgressCallbac
         progress(f"product: {product.n_states} states, built in {product_s:.2f} s")
     result = synthesize(product, precision=cfg.precision, progress=progress,
                         no_guarantee_action=cfg.no_guarantee_action, engine=cfg.engine,
-                        storm_precision=cfg.storm_precision if cfg.engine == "certified" else None)
+                        storm_precision=cfg.storm_precision if cfg.engine == "certified" else None,
+                        storm_prune=cfg.storm_prune if cfg.engine == "certified" else 0.0)
     strategy, p_lo, p_hi = result.dense_tables(product, imdp.n_cells, dfa.n_states)
     acc = np.asarray(dfa.accepting, dtype=bool)
     rej = np.asarray(dfa.rejecting, dtype=bool)

@@ -23,6 +23,12 @@ distribution of the old row maps to one of the new row with the same mass on the
 that mass moved to "truncated" (and, when the old lump carried less than δ, up to δ taken from the kept
 successors' slack). As "truncated" is a failure for p̌ and a success for p̂, this can only lower p̌ and raise
 p̂: both stay sound. p* is checked on the product as given (its certificate needs no positive lower bound).
+
+A smaller model for Storm: with ``storm_prune`` τ > 0 Storm gets the product with every entry of upper
+bound < τ lumped into "truncated" (:func:`dkl2prism.synthesis.prune.prune_small_entries`: same states, rows
+and actions, each row's box containing the image of the full row's). Its strategy is one of the full
+product, and only the strategy (and a starting guess for the evaluation) is taken from Storm: the
+improvement, p̌, p̂ and p* are computed and certified on the full product.
 """
 
 from __future__ import annotations
@@ -53,6 +59,11 @@ DEFAULT_PRECISION = 1e-6
 # Storm's precision for the strategy the engine starts from: on the demo product 0.21 s at 1e-3 against
 # 34.5 s at 1e-6, and the improved strategy is the same either way (BENCHMARKS.md)
 DEFAULT_STORM_PRECISION = 1e-3
+# Entries with an upper bound below this are lumped into "truncated" in the model Storm gets. Off by default:
+# measured on the demo, Dubins and 5D products (BENCHMARKS.md, "A smaller model for Storm") every threshold
+# that shrinks Storm's model perturbs its strategy at hundreds of near-tied states, and the improvement that
+# repairs them (5-8 rounds instead of 1) costs far more than Storm saves; p̌ and Q^yes stay the same.
+DEFAULT_STORM_PRUNE = 0.0
 ENGINES = ("certified", "storm")
 BUILD_CHUNK_ENTRIES = 1 << 20  # entries handed to Storm's matrix builder per call (bounds the Python temporaries)
 UMB_FROM_TRANSITIONS = 1_000_000  # builder "auto": Storm's binary importer from this size (≈ 10× faster)
@@ -100,6 +111,7 @@ class SynthesisResult:
     storm_precision: float = DEFAULT_STORM_PRECISION
     strategy_iterations: int = 0
     certificate: dict[str, Any] | None = None  # what the checks did (states moved, shifts)
+    storm_model: dict[str, Any] | None = None  # what Storm was handed: states, choices, transitions, pruned_below
 
     def record(self) -> dict[str, Any]:
         """The ``synthesis`` record of summary.json: method, whether every bound is certified, the
@@ -118,6 +130,8 @@ class SynthesisResult:
         }
         if self.certificate:
             out["certificate"] = dict(self.certificate)
+        if self.storm_model:
+            out["storm_model"] = dict(self.storm_model)
         return out
 
     def table(self, values: np.ndarray, fill: float | int) -> np.ndarray:
@@ -569,6 +583,7 @@ def synthesize(
     no_guarantee_action: str = "storm",
     engine: str = "certified",
     storm_precision: float | None = None,
+    storm_prune: float | None = None,
 ) -> SynthesisResult:
     """Robust strategy maximising the worst-case probability of satisfying φ, its certified bounds p̌ ≤ p̂,
     and a certified upper bound p* of the best any strategy can guarantee (module docstring).
@@ -579,10 +594,13 @@ def synthesize(
     guarantee. ``progress`` receives one line per stage. ``builder``: see :func:`build_storm_model`
     ("auto": "umb" from UMB_FROM_TRANSITIONS transitions). ``no_guarantee_action``: "storm" keeps the
     strategy everywhere; "lowest" takes the lowest-index action where p* ≤ ``precision``, i.e. where no
-    action guarantees more (:func:`lowest_rows_where_hopeless`).
+    action guarantees more (:func:`lowest_rows_where_hopeless`). ``storm_prune``: Storm's model has the
+    entries with an upper bound below it lumped into "truncated" (module docstring; 0: the full product;
+    None: DEFAULT_STORM_PRUNE (0) with the "certified" engine, 0 with "storm", whose strategy is not improved).
     """
     from dkl2prism.synthesis.bellman import Rows
     from dkl2prism.synthesis.certified import certified_synthesis
+    from dkl2prism.synthesis.prune import check_prune_threshold, prune_small_entries
 
     _check_precision(precision)
     if engine not in ENGINES:
@@ -591,6 +609,9 @@ def synthesize(
     if storm_precision is None:
         storm_precision = DEFAULT_STORM_PRECISION if engine == "certified" else precision
     _check_precision(storm_precision, "Storm precision")
+    if storm_prune is None:
+        storm_prune = DEFAULT_STORM_PRUNE if engine == "certified" else 0.0
+    storm_prune = check_prune_threshold(storm_prune)
     if no_guarantee_action not in NO_GUARANTEE_ACTIONS:
         raise ConfigError(f"no_guarantee_action must be one of {', '.join(map(repr, NO_GUARANTEE_ACTIONS))}, "
                           f"got {no_guarantee_action!r}")
@@ -606,14 +627,23 @@ def synthesize(
             stacklevel=2,
         )
     full = full_original if product is original else Rows.of(product)
-    if builder == "auto":
-        builder = "umb" if product.n_transitions >= UMB_FROM_TRANSITIONS else "memory"
     labels = product_labels(product)
-    say(f"building Storm model: {product.n_states} states, {product.n_rows} choices, "
-        f"{product.n_transitions} transitions")
+    # Storm only picks the starting strategy: a model with the small entries lumped is as good a start and
+    # costs Storm in proportion to its (smaller) size; everything below runs on the full product
+    for_storm, n_pruned = prune_small_entries(product, storm_prune)
+    storm_builder = builder
+    if builder == "auto":
+        storm_builder = "umb" if for_storm.n_transitions >= UMB_FROM_TRANSITIONS else "memory"
+        builder = "umb" if product.n_transitions >= UMB_FROM_TRANSITIONS else "memory"  # for the full product
+    say(f"building Storm model: {for_storm.n_states} states, {for_storm.n_rows} choices, "
+        f"{for_storm.n_transitions} transitions"
+        + (f" ({n_pruned} entries with upper bound < {storm_prune:g} lumped into 'truncated')" if n_pruned else ""))
     model = interruptible(  # seconds of C++ parsing on large products: interruptible like the checks
-        build_storm_model, product.row_group, product.row_ptr, product.col, product.lo, product.hi, labels, builder
+        build_storm_model, for_storm.row_group, for_storm.row_ptr, for_storm.col, for_storm.lo, for_storm.hi, labels,
+        storm_builder
     )
+    storm_model = {"states": for_storm.n_states, "choices": for_storm.n_rows, "transitions": for_storm.n_transitions,
+                   "pruned_below": storm_prune, "entries_pruned": n_pruned}
     t1 = time.perf_counter()
     say(f"Storm: robust Pmax [F accept] with scheduler (precision {storm_precision:g})")
     rows, storm_values, storm_result = _storm_strategy(model, product, storm_precision)
@@ -662,8 +692,9 @@ def synthesize(
         if no_guarantee_action == "lowest":
             rows = lowest_rows_where_hopeless(product, rows, storm_values <= precision)
         t_vi = time.perf_counter()
-        p_lo, p_hi = _uncertified_bounds(model, product, rows, storm_result, no_guarantee_action == "lowest",
-                                         labels, builder, precision)
+        # on the full product: Storm's own induced chain would be the pruned one (sound but looser)
+        p_lo, p_hi = _uncertified_bounds(model, product, rows, storm_result,
+                                         no_guarantee_action == "lowest" or n_pruned > 0, labels, builder, precision)
         p_star = np.full(product.n_states, np.nan)
         timing = (0.0, time.perf_counter() - t_vi, 0.0)
     strategy = product.row_action[rows].copy()
@@ -699,6 +730,7 @@ def synthesize(
         storm_precision=float(storm_precision),
         strategy_iterations=iterations,
         certificate=certificate,
+        storm_model=storm_model,
     )
 
 
