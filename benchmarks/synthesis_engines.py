@@ -2,6 +2,7 @@
 before issue 12) against the certified engine (Storm at 1e-3, strategy improvement, certified p̌, p̂, p*).
 
     .venv/bin/python benchmarks/synthesis_engines.py [--only demo,dubins-0,...] [--json FILE]
+    .venv/bin/python benchmarks/synthesis_engines.py --prune 0,1e-5,1e-4,1e-3 [--only ...] [--json FILE]
 
 Each case is a round of a finished run directory (its IMDP stage) and the task's DFA; the product is built
 once and given to both engines. Make the run directories first (commands in BENCHMARKS.md, "Synthesis
@@ -11,6 +12,11 @@ Per case: wall time of each engine (and its parts), the cost of one Bellman swee
 (ours: nature's greedy response and the row values over every row of the product; Storm's: the difference
 of robust F<=11 and F<=1, over 10 sweeps), p̌ agreement at the cells' initial product states, Q^yes (p̌ ≥
 0.95) of both, and the certified optimality gap p* − p̌. Written to benchmarks/results/synthesis_engines.json.
+
+``--prune``: instead, the certified engine alone at each ``synthesis.storm_prune`` listed (0 first: Storm sees
+the full product), on the same product in the same process: total time and parts, the size of Storm's model,
+p̌ at the cells against the first setting (min / max difference), Q^yes cells, gap max, strategy iterations.
+Written to benchmarks/results/storm_prune.json unless --json says otherwise.
 """
 
 from __future__ import annotations
@@ -189,6 +195,45 @@ def run_case(name: str) -> dict[str, Any] | None:
     return out
 
 
+def prune_case(name: str, taus: list[float]) -> dict[str, Any] | None:
+    """The certified engine at each pruning threshold in ``taus`` on one product (module docstring)."""
+    run, spec, which = CASES[name]
+    if not has_imdp_stages(ROOT / run):
+        print(f"{name}: {run} has no IMDP stages; skipped (make the run first)")
+        return None
+    task = load_task(ROOT / spec)
+    product = build_product(imdps_of_run(ROOT / run)[which], ltlf_to_dfa(task.formula, tuple(task.regions)))
+    init = product.initial_state_of_cell
+    out: dict[str, Any] = {"product_states": product.n_states, "choices": product.n_rows,
+                           "transitions": product.n_transitions, "settings": {}}
+    reference = None
+    for tau in taus:
+        t0 = time.perf_counter()
+        res = storm.synthesize(product, storm_prune=tau)
+        total = time.perf_counter() - t0
+        tm, rec = res.timings, res.record()
+        p_lo = res.p_lo[init]
+        if reference is None:
+            reference = p_lo
+        diff = p_lo - reference
+        row = {"total_s": round(total, 3),
+               **{k: round(getattr(tm, k), 3) for k in ("build_s", "storm_s", "improve_s", "certify_s", "optimum_s")},
+               "storm_model": rec["storm_model"], "certified": rec["certified"],
+               "strategy_iterations": rec["strategy_iterations"],
+               "p_lo_minus_first_min": float(diff.min()), "p_lo_minus_first_max": float(diff.max()),
+               "q_yes_cells": int(np.sum(p_lo >= THRESHOLD)),
+               "gap_max": float(np.max(res.p_star[init] - p_lo)), "mean_p_lo": float(p_lo.mean())}
+        out["settings"][f"{tau:g}"] = row
+        sm = row["storm_model"]
+        print(f"{name} storm_prune {tau:g}: total {total:.1f} s (build {tm.build_s:.1f} / Storm {tm.storm_s:.1f} / "
+              f"improve {tm.improve_s:.1f} / certify {tm.certify_s:.1f} / p* {tm.optimum_s:.1f}); Storm model "
+              f"{sm['transitions']:,} transitions; {rec['strategy_iterations']} strategy iterations; p̌ − first "
+              f"{diff.min():.1e} / {diff.max():.1e}; Q^yes cells {row['q_yes_cells']}; gap max {row['gap_max']:.1e}; "
+              f"certified {rec['certified']}", flush=True)
+        del res
+    return out
+
+
 def peak_memory(name: str) -> dict[str, float]:
     """Peak resident memory (GB) of each engine alone on the case, each in a fresh process (product
     building included: the same in both)."""
@@ -219,10 +264,12 @@ def one_engine(name: str, engine: str) -> None:
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--only", help="comma-separated case names: " + ", ".join(CASES))
-    ap.add_argument("--json", default=str(ROOT / "benchmarks" / "results" / "synthesis_engines.json"))
+    ap.add_argument("--json", help="where to write the results (default benchmarks/results/synthesis_engines.json, "
+                                   "with --prune storm_prune.json)")
     ap.add_argument("--memory", action="store_true", help="also the peak memory of each engine alone (slower)")
     ap.add_argument("--certified-only", action="store_true",
                     help="only the certified engine, one line per case, nothing written (A/B of engine versions)")
+    ap.add_argument("--prune", help="comma-separated storm_prune thresholds (0 first): the certified engine at each")
     ap.add_argument("--one", nargs=2, metavar=("CASE", "ENGINE"), help=argparse.SUPPRESS)  # --memory's child
     args = ap.parse_args()
     if args.one:
@@ -236,13 +283,17 @@ def main() -> None:
     results: dict[str, Any] = {"machine": f"{platform.machine()}, {__import__('os').cpu_count()} cores, "
                                           f"Python {platform.python_version()}",
                                "date": time.strftime("%Y-%m-%d %H:%M"), "cases": {}}
-    path = Path(args.json)
+    results_dir = ROOT / "benchmarks" / "results"
+    path = Path(args.json or results_dir / ("storm_prune.json" if args.prune else "synthesis_engines.json"))
     if path.is_file():
         results["cases"] = json.loads(path.read_text()).get("cases", {})
     for name in names:
-        out = run_case(name)
+        out = prune_case(name, [float(t) for t in args.prune.split(",")]) if args.prune else run_case(name)
+        if out is not None and args.prune:
+            out["command"] = f".venv/bin/python benchmarks/synthesis_engines.py --prune {args.prune} --only {name}"
+            out["date"] = time.strftime("%Y-%m-%d %H:%M")
         if out is not None:
-            if args.memory:
+            if args.memory and not args.prune:
                 out["peak_memory_gb"] = peak_memory(name)
                 print(name, "peak memory (GB):", out["peak_memory_gb"], flush=True)
             results["cases"][name] = out
