@@ -5,7 +5,10 @@ depends on the precision: BENCHMARKS.md, "Synthesis engines (issue 12)"), and on
 a large share of the entries can carry almost no mass (Dubins round 2: 43 % of the 11.5 M entries have
 hi < 1e-4; 5D round 0: 35 %). Storm only chooses the strategy the certified engine starts from
 (synthesis/certified.py improves it and certifies p̌, p̂ and p* on the FULL product), so what Storm sees
-decides where the improvement starts, never a reported bound.
+decides where the improvement starts, never a reported bound. Measured, it does not pay on those products
+(BENCHMARKS.md, "A smaller model for Storm"): Storm's strategy on the full product is already the
+improvement's fixed point, while on any pruned one hundreds of near-tied states start on another action and
+the extra improvement rounds cost more than Storm saves; so ``synthesis.storm_prune`` is 0 (off) by default.
 
 The reduction (:func:`prune_small_entries`), per row: every entry with hi < τ whose successor is not one of
 the product's sinks is dropped, and its mass goes to the absorbing sink "truncated" (a failure of p̌). The
