@@ -203,3 +203,22 @@ def test_the_config_key_is_read_checked_and_part_of_the_stage_key(tmp_path):
             load_task(spec)
     # the synthesis stage's cache key covers every [synthesis] field (dataclasses.asdict), this one included
     assert "storm_prune" in dataclasses.asdict(SynthesisConfig())
+
+
+@needs_mona
+@pytest.mark.parametrize("engine", ["certified", "storm"])
+def test_the_synthesis_stage_hands_the_setting_to_storm_and_records_it(tmp_path, engine):
+    from dkl2prism.synthesis.stage import make_dfa, synthesize_round
+
+    spec = tmp_path / "t.toml"
+    spec.write_text('name = "t"\nsystem = "sys2d"\nformula = "G(!b) & F(a)"\n[regions]\n'
+                    'a = [[[-0.5, 0.5], [-0.5, 0.5]]]\nb = [[[1.0, 1.5], [1.0, 1.5]]]\n'
+                    f'[synthesis]\nengine = "{engine}"\nstorm_prune = 1e-2\n')
+    task = load_task(spec)
+    imdp = random_imdp(40, 2, 8, 0, width=0.6, props=("a", "b"))
+    record = synthesize_round(task, imdp, make_dfa(task)).record
+    # the "storm" engine keeps Storm's strategy unimproved, so it never prunes
+    expect = 1e-2 if engine == "certified" else 0.0
+    assert record["storm_model"]["pruned_below"] == expect
+    assert (record["storm_model"]["entries_pruned"] > 0) == (engine == "certified")
+    assert record["certified"]
