@@ -155,7 +155,7 @@ class SynthesisConfig:
     # The "certified" engine hands Storm the product with every entry of upper bound below this lumped into
     # "truncated" (synthesis/prune.py): Storm only picks the starting strategy; the improvement and every
     # certificate run on the full product. 0 (the default) = Storm sees it all: on the measured products a
-    # pruned model saves part of Storm's time but its strategy needs 5-8 improvement rounds instead of 1,
+    # pruned model saves part of Storm's time but its strategy needs 4-8 improvement rounds instead of 1 (Dubins, 5D),
     # which costs more (BENCHMARKS.md, "A smaller model for Storm").
     storm_prune: float = 0.0
     # Which action the strategy takes where no action guarantees anything (the robust optimum p̌* ≤ precision;

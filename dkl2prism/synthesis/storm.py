@@ -62,7 +62,7 @@ DEFAULT_STORM_PRECISION = 1e-3
 # Entries with an upper bound below this are lumped into "truncated" in the model Storm gets. Off by default:
 # measured on the demo, Dubins and 5D products (BENCHMARKS.md, "A smaller model for Storm") every threshold
 # that shrinks Storm's model perturbs its strategy at hundreds of near-tied states, and the improvement that
-# repairs them (5-8 rounds instead of 1) costs far more than Storm saves; p̌ and Q^yes stay the same.
+# repairs them (4-8 rounds instead of 1 on Dubins and 5D) costs more than Storm saves; p̌ and Q^yes stay the same.
 DEFAULT_STORM_PRUNE = 0.0
 ENGINES = ("certified", "storm")
 BUILD_CHUNK_ENTRIES = 1 << 20  # entries handed to Storm's matrix builder per call (bounds the Python temporaries)
