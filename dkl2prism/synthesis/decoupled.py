@@ -10,26 +10,43 @@ true successor distribution is a product of one 1-D Gaussian per dimension, all 
 Slots and marginal boxes. Per dimension d let E_d be the distinct cell edges of the partition along d (a
 grid refined by halvings: every cell is a union of *elementary boxes*, products of consecutive-edge
 intervals [E_d[k], E_d[k+1]]), K_d the number of elementary intervals. For a row (cell c, action a) the
-successor's coordinate d falls in one of the *slots*
+*window* along d is the elementary intervals k0 .. k1 within WINDOW_SIGMAS standard deviations of the mean
+range, the *window box* the product of the windows, and the successor's coordinate d falls in one of the
+*slots*
 
-    below X (−∞, E_d[0]) | X left of the window [E_d[0], E_d[k0]] | the window's elementary intervals
-    k0 .. k1 (padded with empty slots to a common width) | X right of it [E_d[k1+1], E_d[K]] | above X,
+    below X (−∞, E_d[0]) | X left of the window [E_d[0], E_d[k0]] | the window's slots (padded with empty
+    slots to a common width) | X right of it [E_d[k1+1], E_d[K]] | above X.
 
-the window being the intervals within WINDOW_SIGMAS standard deviations of the mean range (any window is
-sound; it only decides what is resolved and what is merged). Every slot's mass h lies in [lo, hi], the
-exact outward-rounded extrema of the 1-D Gaussian mass over mean ∈ [mean_lo, mean_hi] and total variance
-∈ [var_lo + noise, var_hi + noise] (bounds/transitions.py: _interval_bounds_from_sigma, floor 0), so for
-every x in c the marginal p_d(·|x) of dimension d lies in the box B_d(c, a) = {p : lo ≤ p ≤ hi, Σ p = 1}.
-The successor distribution from x is Π_d p_d(k_d|x), hence it lies in the set of *conditional products*
-p_1(k_1) p_2(k_2|k_1) … p_n(k_n|k_<n) with every conditional in its box.
+Any window is sound (it only decides what is resolved and what is merged). The window is cut into slots
+only at the edges E_d[j] (k0 < j ≤ k1) where a cell boundary across d meets the row's window box, i.e. two
+elementary boxes of the window box, neighbours across E_d[j], lie in different cells (*local slots*;
+:func:`window_slots`, by a summed-area table of those boundaries, :func:`boundary_tables`). All that the
+argument below needs of the window's slots is that every *slot box* (one window slot per dimension) lies
+inside one cell. Local slots have it: if a slot box held elementary boxes of two cells, a path of
+elementary boxes inside it from one to the other, one index changing by one per step, changes cell at some
+step, across an edge E_d[j] strictly inside the slot along d between two elementary boxes of the window box,
+which is then a cut: a contradiction. (The *elementary slots*, each window interval its own slot, have it
+trivially; on a grid of equal cells every edge is a cut and the two coincide. Fewer cuts never loosen the
+bound in exact arithmetic: the exact mass interval of a union of slots lies inside the sum of its parts'
+intervals, so every marginal the merged box allows splits into one the finer boxes allow, on parts of equal
+W.) Why: a split adds its edges to E_d for the whole partition, so with elementary slots every row's window
+gets finer with every round, also far from any split cell; a local slot is only as fine as the cells the
+row's window meets (Dubins, 4 × 4,600 splits, round 3: 24.5 M slot combinations instead of 121 M).
+
+Every slot's mass h lies in [lo, hi], the exact outward-rounded extrema of the 1-D Gaussian mass over mean ∈
+[mean_lo, mean_hi] and total variance ∈ [var_lo + noise, var_hi + noise] (bounds/transitions.py:
+_interval_bounds_from_sigma, floor 0), so for every x in c the marginal p_d(·|x) of dimension d lies in the
+box B_d(c, a) = {p : lo ≤ p ≤ hi, Σ p = 1}. The successor distribution from x is Π_d p_d(k_d|x), hence it
+lies in the set of *conditional products* p_1(k_1) p_2(k_2|k_1) … p_n(k_n|k_<n) with every conditional in
+its box.
 
 Decoupled Bellman operator (of a reachability problem: the success problem, target = accepting DFA states,
 and the failure problem, target = rejecting DFA states or leaving X, whose lower bound gives p̂ = 1 − it).
 For a value vector v over product states (c, q) (s = c·n_dfa + q) and a live state s = (c, q) with action
 a = σ(c, q):
 
-    W_n(k) = v(cell(k), δ(q, L(cell(k))))   k an elementary box of X (a cell's value at every elementary
-             box inside it);  the outside value (0 success, 1 failure) if a slot is outside X;
+    W_n(k) = v(cell(k), δ(q, L(cell(k))))   k a slot box of the window (cell(k) the cell containing it);
+             the outside value (0 success, 1 failure) if a slot is outside X;
              0 on the merged slots and padding (a "truncated" mass: neither target; the failure problem's
              0 is what makes p̂ = 1 − it count it as a success, the success problem's 0 a failure);
     W_{d−1}(k_<d) = min_{p ∈ B_d} Σ_k p(k) W_d(k_<d, k)      (innermost dimension first),
@@ -42,7 +59,7 @@ problem as a success, both pessimistic for the bound being computed.
 Why T bounds the truth (argued for the success problem; the failure problem is the same with its target).
 Let V(x, q) be the probability of success under the controller from x with DFA state q, and
 L(c, q) = inf_{x ∈ c} V(x, q). For x in c, V(x, q) = E_x[V(x', δ(q, L(x')))] (0 outside X), and on an
-elementary box the integrand is ≥ the constant L(cell, q'), on merged slots ≥ 0. So
+slot box the integrand is ≥ the constant L(cell, q') (the box lies in that cell), on merged slots ≥ 0. So
 V(x, q) ≥ Σ_k Π_d p_d(k_d|x) W_n[L](k) ≥ T(L)(c, q): the recursive minimum is at most the value at any
 conditional product (each inner min is pointwise in the prefix, over a set that contains the product's
 conditional), in particular at x's own product. Taking the infimum over x: T(L) ≤ L.
@@ -94,6 +111,9 @@ from dkl2prism.synthesis.bellman import UNIT_ROUNDOFF, gamma, one_minus_up
 
 WINDOW_SIGMAS = 7.0  # the window: elementary intervals within this many standard deviations of the mean range
 CHUNK_ELEMENTS = 1 << 21  # rows per vectorised evaluation: at most about this many slot combinations
+PAD_RATIO = 1.25  # ... padded to at most about this many times its rows' own slot combinations
+MIN_CHUNK_ROWS = 64  # ... once it has this many rows (fewer, larger chunks below: numpy's per-call overhead)
+CACHE_ELEMENTS = 1 << 26  # index tensors kept across sweeps: at most about this many entries (int32: 256 MiB)
 MAX_ELEMENTARY = 50_000_000  # elementary boxes of a partition beyond which the decoupled bounds are skipped
 OUTSIDE, ZERO = -1, -2  # slot codes: outside X; merged / padding (value 0)
 SWEEPS = 200  # default sweep budget of the monotone iteration
@@ -173,30 +193,122 @@ def windows(el: Elementary, b: PosteriorBounds, noise: np.ndarray, cells: np.nda
     return Windows(np.stack(k0s, 1).astype(np.int64), np.stack(nws, 1).astype(np.int64))
 
 
+def boundary_tables(el: Elementary) -> list[np.ndarray]:
+    """Per dimension d the summed-area table of the cell boundaries across d: B_d[k] = 1 where the elementary
+    boxes k and k + e_d lie in different cells (K_d − 1 entries along d, K_a along every other a), S_d[k] =
+    Σ_{j < k} B_d[j] (componentwise <; one leading zero plane per axis), so that the number of boundaries in
+    any box of B's index space is an inclusion–exclusion of 2^n entries of S_d. int32: counts ≤ Π K ≤
+    MAX_ELEMENTARY < 2^31."""
+    shape, n = el.shape, len(el.shape)
+    cell = el.cell.reshape(shape)
+    out = []
+    for d in range(n):
+        lo = np.take(cell, np.arange(shape[d] - 1), axis=d)
+        hi = np.take(cell, np.arange(1, shape[d]), axis=d)
+        S = (lo != hi).astype(np.int32)
+        for ax in range(n):
+            np.cumsum(S, axis=ax, out=S)
+        out.append(np.pad(S, [(1, 0)] * n))
+    return out
+
+
+@dataclass(frozen=True)
+class Slots:
+    """The window slots of each row, per dimension d: ``start[d]``, ``stop[d]`` (R, w_d) the elementary
+    intervals [start, stop) each slot covers (the slot is [E_d[start], E_d[stop]]), ``count`` (R, n) the
+    slots used (≥ 1); beyond ``count`` a dummy slot start = k0, stop = k0 + 1 that no mass is given to."""
+
+    start: tuple[np.ndarray, ...]
+    stop: tuple[np.ndarray, ...]
+    count: np.ndarray
+
+
+def window_slots(el: Elementary, win: Windows, tables: list[np.ndarray] | None = None,
+                 block: int = 1 << 22) -> Slots:
+    """Each row's window cut into slots along every dimension (module docstring, "local slots").
+
+    With ``tables`` (:func:`boundary_tables`) the window along d is cut only at the edges E_d[j], k0 < j ≤ k1,
+    where some cell boundary across d crosses the row's window box: the boundary count of the box
+    [j − 1, j) × Π_{a ≠ d} [k0_a, k0_a + nw_a) of B_d is positive. Without, at every edge (each elementary
+    interval its own slot, the elementary slots). ``block``: about this many (row, edge) pairs at a time."""
+    R, n = win.k0.shape
+    starts, stops, counts = [], [], []
+    for d in range(n):
+        w = int(win.nw[:, d].max()) if R else 1
+        i = np.arange(w)
+        inside = i[None, :] < win.nw[:, d:d + 1]
+        cut = inside & (i[None, :] > 0)  # a cut before window interval i: at edge E_d[k0 + i]
+        if tables is not None and w > 1:
+            S = tables[d]
+            K = el.shape[d]
+            step = max(1, block // w)
+            for r0 in range(0, R, step):
+                r1 = min(R, r0 + step)
+                k0 = win.k0[r0:r1]
+                kn = k0 + win.nw[r0:r1]
+                jb = np.minimum(k0[:, d:d + 1] + i[None, :] - 1, K - 2).clip(0)  # B_d index of edge k0 + i
+                total = np.zeros(jb.shape, dtype=np.int64)
+                for corner in range(1 << n):  # inclusion–exclusion over the box's 2^n corners
+                    sign, idx = 1, []
+                    for a in range(n):
+                        up = (corner >> a) & 1
+                        sign = sign if up else -sign
+                        if a == d:
+                            idx.append(jb + up)
+                        else:
+                            idx.append(np.broadcast_to((kn[:, a] if up else k0[:, a])[:, None], jb.shape))
+                    total += sign * S[tuple(idx)]
+                cut[r0:r1] &= total > 0
+        is_start = cut.copy()
+        is_start[:, 0] = True
+        slot = np.cumsum(is_start, axis=1) - 1
+        count = is_start.sum(1)
+        wl = int(count.max()) if R else 1
+        k0d = win.k0[:, d]
+        start = np.repeat(k0d[:, None], wl, axis=1)
+        rr, ii = np.nonzero(is_start)
+        start[rr, slot[rr, ii]] = k0d[rr] + ii
+        stop = np.empty_like(start)
+        stop[:, :-1] = start[:, 1:]
+        s = np.arange(wl)[None, :]
+        last = s == count[:, None] - 1
+        stop = np.where(last, (k0d + win.nw[:, d])[:, None], stop)
+        pad = s >= count[:, None]
+        start = np.where(pad, k0d[:, None], start)
+        stop = np.where(pad, k0d[:, None] + 1, stop)
+        starts.append(start)
+        stops.append(stop)
+        counts.append(count)
+    return Slots(tuple(starts), tuple(stops), np.stack(counts, 1).astype(np.int64))
+
+
 def marginal_boxes(el: Elementary, b: PosteriorBounds, noise: np.ndarray, cells: np.ndarray, actions: np.ndarray,
-                   win: Windows, widths: tuple[int, ...] | None = None
+                   win: Windows, widths: tuple[int, ...] | None = None, slots: Slots | None = None
                    ) -> tuple[list[np.ndarray], list[np.ndarray], list[np.ndarray]]:
     """Per dimension d the slot codes ``g`` (R, S_d) and the mass bounds ``lo``, ``hi`` (R, S_d) of the rows
     (cells[r], actions[r]) with S_d = widths[d] + 4 slots: 0 below X, 1 X left of the window, 2 .. S_d − 3
-    the window (padding beyond its length: [0, 0]), S_d − 2 X right of it, S_d − 1 above X. ``g`` is the
-    elementary interval of a window slot, OUTSIDE for slots outside X, ZERO for the merged and padding slots."""
+    the window's slots (``slots``, :func:`window_slots`; the elementary slots if None; padding beyond their
+    count: [0, 0]), S_d − 2 X right of it, S_d − 1 above X. ``g`` is the first elementary interval of a window
+    slot (the slot's cell is that of any elementary box in it), OUTSIDE for slots outside X, ZERO for the
+    merged and padding slots."""
     m_lo, m_hi, s_lo, s_hi = _sigmas(b, noise, cells, actions)
     R = cells.size
+    if slots is None:
+        slots = window_slots(el, win)
     if widths is None:
-        widths = tuple(int(x) for x in win.nw.max(0)) if R else (1,) * len(el.edges)
+        widths = tuple(int(x) for x in slots.count.max(0)) if R else (1,) * len(el.edges)
     gs, los, his = [], [], []
     for d, e in enumerate(el.edges):
         K, w = e.size - 1, widths[d]
         S = w + 4
         k0, nw = win.k0[:, d], win.nw[:, d]
-        k = k0[:, None] + np.arange(w)[None, :]
-        used = np.arange(w)[None, :] < nw[:, None]
-        kk = np.minimum(k, K - 1)
+        used = np.arange(w)[None, :] < slots.count[:, d:d + 1]
+        first, stop = _pad_to(slots.start[d], w, k0), _pad_to(slots.stop[d], w, k0 + 1)
         a = np.empty((R, S))
         c = np.empty((R, S))
         a[:, 0], c[:, 0] = -np.inf, e[0]
         a[:, S - 1], c[:, S - 1] = e[-1], np.inf
-        a[:, 2:S - 2], c[:, 2:S - 2] = e[kk], e[kk + 1]
+        a[:, 2:S - 2], c[:, 2:S - 2] = e[first], e[stop]
         k1 = k0 + nw - 1
         has_l, has_r = k0 > 0, k1 < K - 1
         # merged slots (an interval of X where present; a dummy valid interval where not, zeroed below)
@@ -211,11 +323,18 @@ def marginal_boxes(el: Elementary, b: PosteriorBounds, noise: np.ndarray, cells:
         hi = np.where(present, hi, 0.0)
         g = np.full((R, S), ZERO, dtype=np.int64)
         g[:, 0] = g[:, S - 1] = OUTSIDE
-        g[:, 2:S - 2] = np.where(used, kk, ZERO)
+        g[:, 2:S - 2] = np.where(used, first, ZERO)
         gs.append(g)
         los.append(lo)
         his.append(hi)
     return gs, los, his
+
+
+def _pad_to(x: np.ndarray, w: int, fill: np.ndarray) -> np.ndarray:
+    """The first ``w`` columns of ``x`` (R, ·), padded with ``fill`` (R,) where it has fewer."""
+    if x.shape[1] >= w:
+        return x[:, :w]
+    return np.concatenate([x, np.repeat(fill[:, None], w - x.shape[1], axis=1)], axis=1)
 
 
 # ---------------------------------------------------------------------------------------------------
@@ -231,14 +350,15 @@ def level_min(W: np.ndarray, lo: np.ndarray, hi: np.ndarray, sound: bool = True)
     L = W.shape[-1]
     lo_b, hi_b = np.broadcast_to(lo, W.shape), np.broadcast_to(hi, W.shape)
     order = np.argsort(W, axis=-1, kind="stable")
-    ws = np.take_along_axis(W, order, -1)
-    slack = np.take_along_axis(hi_b, order, -1) - np.take_along_axis(lo_b, order, -1)
-    room = 1.0 - lo_b.sum(-1, keepdims=True)
+    # slack and room from the (small, broadcast) boxes: one gather of the W-sized tensor, not three
+    slack = np.take_along_axis(np.broadcast_to(hi - lo, W.shape), order, -1)
+    room = 1.0 - np.sum(lo, axis=-1, keepdims=True)
     before = np.cumsum(slack, -1) - slack
     # the greedy fills the entries in increasing W: the breakpoint is the first whose slack it does not fill
+    # (any λ gives a valid dual bound, so how exactly the float comparison picks it does not matter)
     not_full = (room - before < slack) & (slack > 0)
     j = np.where(not_full.any(-1), np.argmax(not_full, -1), L - 1)
-    lam = np.take_along_axis(ws, j[..., None], -1)
+    lam = np.take_along_axis(W, np.take_along_axis(order, j[..., None], -1), -1)
     dif = W - lam
     terms = np.where(dif >= 0.0, lo_b * dif, hi_b * dif)
     g = lam[..., 0] + terms.sum(-1)
@@ -293,7 +413,12 @@ class Operator:
     """T̃ (and its plain-float twin) for the live product states of one strategy (module docstring)."""
 
     def __init__(self, partition: Partition, bounds: PosteriorBounds, noise: np.ndarray, tables: StrategyTables,
-                 chunk_elements: int = CHUNK_ELEMENTS) -> None:
+                 chunk_elements: int = CHUNK_ELEMENTS, local: bool = True,
+                 cache_elements: int = CACHE_ELEMENTS) -> None:
+        """``local``: the local slots (each row's window cut only where a cell boundary crosses it; module
+        docstring); False: the elementary slots (every window interval its own slot; the same bounds up to
+        rounding, for comparison). ``cache_elements``: index tensors kept across sweeps, at most about this
+        many entries in all (the rest are rebuilt at every evaluation)."""
         self.el = elementary_boxes(partition)
         self.n_dfa = int(tables.dfa_delta.shape[0])
         self.tables = tables
@@ -308,30 +433,42 @@ class Operator:
         cells, actions = self.states // self.n_dfa, strat[self.states]
         noise = np.asarray(noise, dtype=np.float64)
         win = windows(self.el, bounds, noise, cells, actions)
-        size = np.prod(win.nw + 4, axis=1)
-        order = np.argsort(size, kind="stable")  # rows of similar window sizes together
+        slots = window_slots(self.el, win, boundary_tables(self.el) if local else None)
+        self.slot_counts = slots.count
+        width = slots.count
+        # rows of similar slot counts together: lexicographic order of the counts (dimension 0 first), and a
+        # chunk closes at about chunk_elements padded slot combinations, or once padding to its largest count
+        # per dimension would cost more than PAD_RATIO × its rows' own combinations (after MIN_CHUNK_ROWS rows)
+        order = np.lexsort(width.T[::-1])
+        own = np.prod(width + 4, axis=1)
         self.chunks: list[Chunk] = []
         cached = 0
         i = 0
         while i < order.size:
             j = i + 1
-            top = win.nw[order[i]].copy()
+            top = width[order[i]].copy()
+            exact = int(own[order[i]])
             while j < order.size:
-                nxt = np.maximum(top, win.nw[order[j]])
-                if (j + 1 - i) * int(np.prod(nxt + 4)) > chunk_elements:
+                nxt = np.maximum(top, width[order[j]])
+                padded = (j + 1 - i) * int(np.prod(nxt + 4))
+                if padded > chunk_elements or (j - i >= MIN_CHUNK_ROWS and padded > PAD_RATIO * (exact + own[order[j]])):
                     break
                 top = nxt
+                exact += int(own[order[j]])
                 j += 1
             rows = np.sort(order[i:j])
             sub = Windows(win.k0[rows], win.nw[rows])
+            sub_slots = Slots(tuple(x[rows] for x in slots.start), tuple(x[rows] for x in slots.stop),
+                              slots.count[rows])
             g, lo, hi = marginal_boxes(self.el, bounds, noise, cells[rows], actions[rows], sub,
-                                       tuple(int(x) for x in top))
+                                       tuple(int(x) for x in top), sub_slots)
             ch = Chunk(self.states[rows], self.states[rows] % self.n_dfa, g, lo, hi)
-            if cached + (j - i) * int(np.prod(top + 4)) <= 8 * chunk_elements:  # keep a few index tensors
+            if cached + (j - i) * int(np.prod(top + 4)) <= cache_elements:
                 ch.index = self._index(ch)
                 cached += ch.index.size
             self.chunks.append(ch)
             i = j
+        self.elements = sum(ch.states.size * int(np.prod([g.shape[1] for g in ch.g])) for ch in self.chunks)
 
     def _index(self, ch: Chunk) -> np.ndarray:
         """(R, S_1, …, S_n) product-state index of every slot combination: a state, or n_states for ZERO
@@ -353,7 +490,7 @@ class Operator:
         q_next = self.tables.dfa_delta[ch.q.reshape((R,) + (1,) * n), letter]
         idx = cell * self.n_dfa + q_next
         idx = np.where(outside, self.n_states + 1, np.where(zero, self.n_states, idx))
-        return idx.astype(np.int64)
+        return idx.astype(np.int32 if self.n_states + 2 < 2 ** 31 else np.int64)  # half the memory of a cache
 
     def problem(self, failure: bool) -> Problem:
         """The success problem (target accepting) or the failure problem (target rejecting or leaving X)."""
@@ -436,13 +573,14 @@ def expected_steps(op: Operator, prob: Problem, sweeps: int) -> np.ndarray:
 
 
 def certify_lower(op: Operator, prob: Problem, candidate: np.ndarray, eta: float = 1e-13, step_sweeps: int = 20,
-                  rounds: int = 30, margin: float = 1e-6) -> Certified:
+                  rounds: int = 30, margin: float = 1e-6, steps: np.ndarray | None = None) -> Certified:
     """A vector that passes :func:`check_lower_certificate`, from ``candidate``: shifted down by η·w
     (:func:`expected_steps`), then failing states lowered to their bound less (1 + margin) × the deficit
     (relative, so the lowering dies out instead of creeping), for ``rounds`` rounds, then to 0 (0 needs no check).
-    Lowering keeps every hypothesis; only the final whole check decides."""
+    Lowering keeps every hypothesis; only the final whole check decides. ``steps``: w computed before (it
+    depends on the operator only, not on the problem), else :func:`expected_steps` with ``step_sweeps``."""
     live = np.isnan(prob.fixed)
-    w = expected_steps(op, prob, step_sweeps)
+    w = expected_steps(op, prob, step_sweeps) if steps is None else steps
     v = np.where(live, np.clip(np.nan_to_num(candidate) - eta * w, 0.0, 1.0), np.nan_to_num(prob.fixed))
     moved = np.zeros(op.n_states, dtype=bool)
     for r in range(rounds + 1):
@@ -465,8 +603,8 @@ def certify_lower(op: Operator, prob: Problem, candidate: np.ndarray, eta: float
 
 
 def decoupled_bounds(partition: Partition, bounds: PosteriorBounds, noise: np.ndarray, tables: StrategyTables,
-                     sweeps: int = SWEEPS, tol: float = TOLERANCE, certified: bool = True, independent: bool = True
-                     ) -> tuple[np.ndarray, np.ndarray, dict[str, Any]]:
+                     sweeps: int = SWEEPS, tol: float = TOLERANCE, certified: bool = True, independent: bool = True,
+                     local: bool = True) -> tuple[np.ndarray, np.ndarray, dict[str, Any]]:
     """(p̌, p̂) per (cell, DFA state), tightened by the decoupled operator under the tables' strategy, and a
     record {"certified", "states_raised", "seconds", ...}. p̌_out ≥ the tables' p̌ and p̂_out ≤ their p̂; both
     stay bounds of the true probability under the strategy (module docstring: monotone iteration from the
@@ -485,10 +623,11 @@ def decoupled_bounds(partition: Partition, bounds: PosteriorBounds, noise: np.nd
     shape = tables.p_lo.shape
     p_lo, p_hi = tables.p_lo.copy(), tables.p_hi.copy()
     try:
-        op = Operator(partition, bounds, noise, tables)
+        op = Operator(partition, bounds, noise, tables, local=local)
     except ValueError as e:  # too many elementary boxes: keep the run's bounds
         return p_lo, p_hi, {"certified": True, "states_raised": 0, "seconds": time.perf_counter() - t0,
                             "skipped": str(e)}
+    t_op = time.perf_counter() - t0
     lo0 = np.nan_to_num(p_lo.reshape(-1), nan=0.0)
     succ = op.problem(failure=False)
     v, sweeps_lo, change_lo = op.iterate(lo0 if certified else np.zeros_like(lo0), succ, sweeps, tol)
@@ -501,10 +640,11 @@ def decoupled_bounds(partition: Partition, bounds: PosteriorBounds, noise: np.nd
     check: dict[str, Any] = {}
     if independent:
         t1 = time.perf_counter()
+        w = expected_steps(op, succ, INDEPENDENT_STEP_SWEEPS)  # one shift direction serves both problems
         for name, prob, vec in (("lower", succ, v), ("upper", fail, y)):
-            c = certify_lower(op, prob, vec, step_sweeps=INDEPENDENT_STEP_SWEEPS)
+            c = certify_lower(op, prob, vec, steps=w)
             live_s = op.states
-            check[name] = {"passed": c.passed, "lowered": c.lowered,
+            check[name] = {"passed": c.passed, "lowered": c.lowered, "rounds": c.rounds,
                            "max_shortfall": float(np.max(vec[live_s] - c.values[live_s], initial=0.0))}
         check["seconds"] = time.perf_counter() - t1
     new_lo = np.maximum(lo0, v).reshape(shape)
@@ -516,7 +656,8 @@ def decoupled_bounds(partition: Partition, bounds: PosteriorBounds, noise: np.nd
     raised = int(np.sum(new_lo[live] > tables.p_lo[live])) + int(np.sum(new_hi[live] < tables.p_hi[live]))
     record = {"certified": bool(certified), "states_raised": raised, "seconds": time.perf_counter() - t0,
               "sweeps": [sweeps_lo, sweeps_hi], "last_change": [change_lo, change_hi],
-              "rows": int(op.states.size), "chunks": len(op.chunks)}
+              "rows": int(op.states.size), "chunks": len(op.chunks), "slot_combinations": int(op.elements),
+              "operator_s": t_op}
     if independent:
         record["independent"] = check
     return new_lo, new_hi, record

@@ -157,32 +157,49 @@ def test_line_assembly_and_value_by_hand() -> None:
         assert Fraction(float(t[s])) <= exact and float(exact) - t[s] < 1e-14
 
 
-def square(refined: bool = False) -> tuple[Partition, PosteriorBounds, np.ndarray]:
-    """X = [0, 2]², a 4 × 4 grid, a = the top-right quarter [1, 2]²; drifts DRIFTS, noise 0.2².
-    ``refined``: cell 0 split along dimension 0 and one half along dimension 1 (elementary intervals from
-    the distinct edges: 5 × 4)."""
-    P = grid_partition(Box(np.zeros(2), np.full(2, 2.0)), np.full(2, 0.5),
-                       {"a": (Box(np.ones(2), np.full(2, 2.0)),), "b": ()})
-    if refined:
+# name: (side of X = [0, side]², goal a = [goal, side]², noise standard deviation)
+PLANES = {"grid": (2.0, 1.0, 0.2), "refined": (2.0, 1.0, 0.2), "corner": (4.0, 2.0, 0.1)}
+
+
+def plane(kind: str) -> tuple[Partition, PosteriorBounds, np.ndarray]:
+    """A grid of 0.5-cells over X = [0, side]² (PLANES), drifts DRIFTS.
+
+    "grid": 4 × 4 cells, a = the top-right quarter [1, 2]², noise 0.2².
+    "refined": the same, cell 0 split along dimension 0 and one half along dimension 1 (elementary intervals
+    from the distinct edges: 5 × 5).
+    "corner": 8 × 8 cells over [0, 4]², a = [2, 4]², noise 0.1²; the corner cell [0, 0.5]² split in four and
+    one quarter again along dimension 0 (edges 0.125, 0.25 along 0 and 0.25 along 1 for the whole partition):
+    the windows (7σ = 0.7 around a 0.5-wide mean range) of most rows do not meet the corner, so their local
+    slots merge the new intervals (one slot [0, 0.5] where the window reaches the first row or column)."""
+    side, goal, sd = PLANES[kind]
+    P = grid_partition(Box(np.zeros(2), np.full(2, side)), np.full(2, 0.5),
+                       {"a": (Box(np.full(2, goal), np.full(2, side)),), "b": ()})
+    if kind == "refined":
         P, _ = P.split(np.array([0]), np.array([0]))
         P, _ = P.split(np.array([P.n_cells - 1]), np.array([1]))
-    return P, affine_bounds(P, list(DRIFTS)), np.full(2, NOISE_SD ** 2)
+    elif kind == "corner":
+        P, _ = P.split(np.array([0]), np.array([0]))
+        n = P.n_cells
+        P, _ = P.split(np.array([n - 2, n - 1]), np.array([1, 1]))
+        P, _ = P.split(np.array([P.n_cells - 1]), np.array([0]))
+    return P, affine_bounds(P, list(DRIFTS)), np.full(2, sd ** 2)
 
 
 DRIFTS = np.array([[0.3, 0.3], [0.1, 0.4]])
 NOISE_SD = 0.2
 
 
-@pytest.mark.parametrize("refined", [False, True])
-def test_square_against_rationals(refined: bool) -> None:
+@pytest.mark.parametrize("kind", list(PLANES))
+def test_square_against_rationals(kind: str) -> None:
     """Every row's T̃(v) is below, and within 1e-13 of, the recursive min in rationals of W built here
-    independently (each elementary box located by its centre)."""
-    P, b, noise = square(refined)
+    independently (each slot box's cell located at the centre of its first elementary box: that the whole
+    box lies in that cell is test_local_slot_boxes_lie_in_one_cell's)."""
+    P, b, noise = plane(kind)
     actions = np.arange(P.n_cells) % 2
     tables = tables_for(P, actions)
     op = D.Operator(P, b, noise, tables)
     el = op.el
-    assert el.shape == ((5, 5) if refined else (4, 4))
+    assert el.shape == {"grid": (4, 4), "refined": (5, 5), "corner": (10, 9)}[kind]
     rng = np.random.default_rng(0)
     v = np.zeros(op.n_states)
     v[op.states] = rng.random(op.states.size)
@@ -209,12 +226,109 @@ def test_square_against_rationals(refined: bool) -> None:
 
 
 # ---------------------------------------------------------------------------------------------------
+# Local slots
+
+
+def test_local_slots_by_hand() -> None:
+    """X = [0, 2] × [0, 1], cells A = [0, 1] × [0, 1], B = [1, 2] × [0, 0.5], C = [1, 2] × [0.5, 1]: the
+    edge 0.5 along dimension 1 is a cut only where the window box reaches B / C. Row 0 (window x ∈ [0, 1],
+    y ∈ [0, 1]) gets one slot [0, 1] along y; row 1 (the whole of X) two, [0, 0.5] and [0.5, 1]; row 2
+    (x ∈ [1, 2]) two. Along x the edge 1 (A | B, C) is a cut wherever the window has it. The merged slot's
+    mass bounds are those of [0, 1] itself."""
+    P = grid_partition(Box(np.zeros(2), np.array([2.0, 1.0])), np.array([1.0, 1.0]), {"a": (), "b": ()})
+    P, _ = P.split(np.array([1]), np.array([1]))
+    el = D.elementary_boxes(P)
+    assert [e.tolist() for e in el.edges] == [[0.0, 1.0, 2.0], [0.0, 0.5, 1.0]]
+    win = D.Windows(np.array([[0, 0], [0, 0], [1, 0]]), np.array([[1, 2], [2, 2], [1, 2]]))
+    sl = D.window_slots(el, win, D.boundary_tables(el))
+    assert sl.count.tolist() == [[1, 1], [2, 2], [1, 2]]
+    assert sl.start[1].tolist() == [[0, 0], [0, 1], [0, 1]]  # row 0: one slot, then a dummy (start k0)
+    assert sl.stop[1].tolist() == [[2, 1], [1, 2], [1, 2]]  # row 0: [0, 2) then the dummy [0, 1)
+    assert sl.start[0].tolist() == [[0, 0], [0, 1], [1, 1]] and sl.stop[0].tolist() == [[1, 1], [1, 2], [2, 2]]
+    elem = D.window_slots(el, win)  # elementary slots: every window interval its own slot
+    assert elem.count.tolist() == [[1, 2], [2, 2], [1, 2]]
+    # the merged slot's box: [0, 1] along y, the mass bounds of that interval
+    b = affine_bounds(P, [np.array([0.0, 0.0])])
+    noise = np.array([0.04, 0.04])
+    cells, actions = np.array([0]), np.array([0])
+    sub = D.Windows(win.k0[:1], win.nw[:1])
+    sub_slots = D.Slots(tuple(x[:1] for x in sl.start), tuple(x[:1] for x in sl.stop), sl.count[:1])
+    g, lo, hi = D.marginal_boxes(el, b, noise, cells, actions, sub, (1, 1), sub_slots)
+    assert g[1].tolist() == [[D.OUTSIDE, D.ZERO, 0, D.ZERO, D.OUTSIDE]]
+    from dkl2prism.bounds.transitions import _interval_bounds_from_sigma
+    m_lo, m_hi = b.mean_lo[0, 0, 1:2][None, :], b.mean_hi[0, 0, 1:2][None, :]
+    s = np.sqrt(np.array([[0.04]]))
+    lo1, hi1 = _interval_bounds_from_sigma(np.array([[0.0]]), np.array([[1.0]]), m_lo, m_hi, s, s, floor=0.0)
+    assert lo[1][0, 2] == lo1[0, 0] and hi[1][0, 2] == hi1[0, 0]
+
+
+@pytest.mark.parametrize("kind", ["grid"])
+def test_local_slots_are_the_elementary_ones_on_a_grid(kind: str) -> None:
+    """On a grid of equal cells every edge is a cell boundary: the same slots, boxes and T̃ to the bit."""
+    for P, b, noise in (plane(kind), line()):
+        tables = tables_for(P, np.arange(P.n_cells) % 2)
+        local, elem = D.Operator(P, b, noise, tables), D.Operator(P, b, noise, tables, local=False)
+        assert np.array_equal(local.slot_counts, elem.slot_counts)
+        assert len(local.chunks) == len(elem.chunks)
+        for a, c in zip(local.chunks, elem.chunks):
+            assert np.array_equal(a.states, c.states)
+            for d in range(len(a.g)):
+                assert np.array_equal(a.g[d], c.g[d])
+                assert np.array_equal(a.lo[d], c.lo[d]) and np.array_equal(a.hi[d], c.hi[d])
+        v = np.random.default_rng(1).random(local.n_states)
+        assert np.array_equal(local.bellman(v, 0.0), elem.bellman(v, 0.0))
+
+
+@pytest.mark.parametrize("kind", ["refined", "corner"])
+def test_local_slot_boxes_lie_in_one_cell(kind: str) -> None:
+    """The one property the soundness argument needs of the slots: every slot box (one window slot per
+    dimension) lies in one cell; here by listing its elementary boxes. On "corner" some rows merge."""
+    P, b, noise = plane(kind)
+    op = D.Operator(P, b, noise, tables_for(P, np.arange(P.n_cells) % 2))
+    el = op.el
+    cell = el.cell.reshape(el.shape)
+    win = D.windows(el, b, noise, op.states // op.n_dfa, np.arange(P.n_cells)[op.states // op.n_dfa] % 2)
+    sl = D.window_slots(el, win, D.boundary_tables(el))
+    merged = 0
+    for r in range(op.states.size):
+        for i in range(sl.count[r, 0]):
+            for j in range(sl.count[r, 1]):
+                box = cell[sl.start[0][r, i]:sl.stop[0][r, i], sl.start[1][r, j]:sl.stop[1][r, j]]
+                assert box.size > 0 and np.all(box == box.flat[0])
+        merged += int(np.any(sl.count[r] < win.nw[r]))
+    assert np.array_equal(op.slot_counts, sl.count)
+    if kind == "corner":
+        assert merged > 0
+
+
+@pytest.mark.parametrize("kind", ["refined", "corner"])
+def test_local_slots_never_looser(kind: str) -> None:
+    """T̃ with local slots ≥ T̃ with elementary slots (up to the rounding allowance) at random values: a merged
+    slot's mass interval lies inside the sum of its parts'. On "corner" strictly tighter somewhere."""
+    P, b, noise = plane(kind)
+    tables = tables_for(P, np.arange(P.n_cells) % 2)
+    local, elem = D.Operator(P, b, noise, tables), D.Operator(P, b, noise, tables, local=False)
+    assert np.all(local.slot_counts <= elem.slot_counts)
+    assert kind == "refined" or np.any(local.slot_counts < elem.slot_counts)
+    rng = np.random.default_rng(5)
+    gain = 0.0
+    for outside in (0.0, 1.0):
+        for _ in range(5):
+            v = rng.random(local.n_states)
+            t_loc, t_el = local.bellman(v, outside), elem.bellman(v, outside)
+            assert np.all(t_loc[local.states] >= t_el[local.states] - 1e-13)
+            gain = max(gain, float(np.max(t_loc[local.states] - t_el[local.states])))
+    if kind == "corner":
+        assert gain > 1e-6
+
+
+# ---------------------------------------------------------------------------------------------------
 # The certificate
 
 
-@pytest.mark.parametrize("refined", [False, True])
-def test_certificate_accepts_a_shifted_fixed_point_and_rejects_a_too_high_vector(refined: bool) -> None:
-    P, b, noise = square(refined)
+@pytest.mark.parametrize("kind", list(PLANES))
+def test_certificate_accepts_a_shifted_fixed_point_and_rejects_a_too_high_vector(kind: str) -> None:
+    P, b, noise = plane(kind)
     op = D.Operator(P, b, noise, tables_for(P, np.arange(P.n_cells) % 2))
     prob = op.problem(failure=False)
     v, _, change = op.iterate(np.zeros(op.n_states), prob, 2000, 1e-15)  # Kleene from 0: ≤ lfp at every sweep
@@ -241,12 +355,13 @@ def test_certificate_accepts_a_shifted_fixed_point_and_rejects_a_too_high_vector
 # Soundness by simulation of the known system
 
 
-@pytest.mark.parametrize("refined", [False, True])
-def test_bounds_hold_in_simulation(refined: bool) -> None:
+@pytest.mark.parametrize("kind", list(PLANES))
+def test_bounds_hold_in_simulation(kind: str) -> None:
     """Start from the trivial run bounds 0 / 1; the decoupled p̌, p̂ of every cell's initial product state
-    must contain the empirical success rate of the true system (x + drift_σ + N(0, 0.2²)) from uniform
-    points of the cell, up to a Wilson interval at α = 1e-4 (many cells)."""
-    P, b, noise = square(refined)
+    must contain the empirical success rate of the true system (x + drift_σ + N(0, sd²)) from uniform
+    points of the cell, up to a Wilson interval at α = 1e-4 (many cells). "corner": local slots that merge."""
+    P, b, noise = plane(kind)
+    side, goal, sd = PLANES[kind]
     actions = np.arange(P.n_cells) % 2
     tables = tables_for(P, actions)
     p_lo, p_hi, rec = D.decoupled_bounds(P, b, noise, tables, sweeps=2000, tol=1e-14)
@@ -269,13 +384,13 @@ def test_bounds_hold_in_simulation(refined: bool) -> None:
             if idx.size == 0:
                 break
             xa = x[idx]
-            inside = np.all((xa >= 0) & (xa <= 2), axis=1)
-            goal = inside & np.all(xa >= 1, axis=1)
-            success[idx[goal]] = True
-            active[idx[goal | ~inside]] = False
-            keep = idx[inside & ~goal]
+            inside = np.all((xa >= 0) & (xa <= side), axis=1)
+            reached = inside & np.all(xa >= goal, axis=1)
+            success[idx[reached]] = True
+            active[idx[reached | ~inside]] = False
+            keep = idx[inside & ~reached]
             cells = P.locate(x[keep])
-            x[keep] = x[keep] + drifts[actions[cells]] + rng.normal(0, NOISE_SD, (keep.size, 2))
+            x[keep] = x[keep] + drifts[actions[cells]] + rng.normal(0, sd, (keep.size, 2))
         assert not active.any()
         w_lo, w_hi = wilson_interval(np.array([success.sum()]), runs, alpha=1e-4)
         assert w_hi[0] >= p_lo[c, 0], (c, success.mean(), p_lo[c, 0])
