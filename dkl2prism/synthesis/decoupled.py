@@ -52,13 +52,25 @@ a = σ(c, q):
     W_{d−1}(k_<d) = min_{p ∈ B_d} Σ_k p(k) W_d(k_<d, k)      (innermost dimension first),
     T(v)(s) = W_0.
 
+Special slots (how T is evaluated). W_n is u (the outside value) wherever some coordinate is an outside
+slot, and 0 wherever none is but some coordinate is a merged or padding slot. So below a prefix k_≤d that
+ends in an outside slot (its other entries window slots) every inner value is u, and the inner recursion is u
+exactly (every B_e holds a distribution, the true marginal, and Σ p = 1); below one that ends in a merged
+slot it is Z_{d+1}, the recursive min over the dimensions e > d of u·[some k_e outside]: Z_n = 0 and
+Z_e = min_{p ∈ B_e} (u on e's two outside slots, Z_{e+1} on its other slots). Hence only the window slot
+combinations need a tensor (Π_d w_d entries, not Π_d (w_d + 4): 64 against 512 for windows of 4 slots in
+3D, 243 against 16,807 for 3 slots in 5D), and level d's vector of a window prefix is [u, Z_{d+1}, the
+window slots' inner values, Z_{d+1}, u] (:func:`window_recursive_min`; the same recursion as
+:func:`recursive_min` of the full tensor, its constants exact where that one's level bounds them from below).
+Padding slots carry no mass (lo = hi = 0), so their value (0) does not change the minimum.
+
 Fixed states: the target 1; the other decided DFA states 0; live states without an action (product states
 the joint IMDP never reaches) 0, i.e. the success problem counts reaching them as a failure and the failure
 problem as a success, both pessimistic for the bound being computed.
 
 Why T bounds the truth (argued for the success problem; the failure problem is the same with its target).
 Let V(x, q) be the probability of success under the controller from x with DFA state q, and
-L(c, q) = inf_{x ∈ c} V(x, q). For x in c, V(x, q) = E_x[V(x', δ(q, L(x')))] (0 outside X), and on an
+L(c, q) = inf_{x ∈ c} V(x, q). For x in c, V(x, q) = E_x[V(x', δ(q, L(x')))] (0 outside X), and on a
 slot box the integrand is ≥ the constant L(cell, q') (the box lies in that cell), on merged slots ≥ 0. So
 V(x, q) ≥ Σ_k Π_d p_d(k_d|x) W_n[L](k) ≥ T(L)(c, q): the recursive minimum is at most the value at any
 conditional product (each inner min is pointwise in the prefix, over a set that contains the product's
@@ -379,6 +391,33 @@ def recursive_min(W: np.ndarray, lo: list[np.ndarray], hi: list[np.ndarray], sou
     return W
 
 
+def window_recursive_min(W: np.ndarray, lo: list[np.ndarray], hi: list[np.ndarray], outside: float,
+                         sound: bool = True) -> np.ndarray:
+    """:func:`recursive_min` of the full slot tensor, from its window part only: W (R, w_1, …, w_n) on the
+    window slot combinations, lo[d], hi[d] (R, w_d + 4) in marginal_boxes' layout, ``outside`` the value u of
+    leaving X (module docstring, "special slots"). At level d the vector along d of a window prefix is
+    [u, Z_{d+1}, inner values of the window slots, Z_{d+1}, u], Z the value below a merged slot."""
+    n = len(lo)
+    R = W.shape[0]
+    u = float(outside)
+    Z = np.zeros(R)  # Z_n: nothing inside the innermost dimension
+    for d in reversed(range(n)):
+        S = lo[d].shape[1]
+        pre = W.shape[1:-1]
+        full = np.empty((R,) + pre + (S,))
+        full[..., 0] = full[..., S - 1] = u
+        full[..., 1] = full[..., S - 2] = Z.reshape((R,) + (1,) * len(pre))
+        full[..., 2:S - 2] = W
+        shp = (R,) + (1,) * d + (S,)
+        W = level_min(full, lo[d].reshape(shp), hi[d].reshape(shp), sound=sound)
+        if d > 0:  # Z_d = min over B_d of [u on the outside slots, Z_{d+1} elsewhere]
+            zv = np.empty((R, S))
+            zv[:, 0] = zv[:, S - 1] = u
+            zv[:, 1:S - 1] = Z[:, None]
+            Z = level_min(zv, lo[d], hi[d], sound=sound)
+    return W
+
+
 # ---------------------------------------------------------------------------------------------------
 # Reachability problems over the product and their Bellman operator
 
@@ -440,7 +479,8 @@ class Operator:
         # chunk closes at about chunk_elements padded slot combinations, or once padding to its largest count
         # per dimension would cost more than PAD_RATIO × its rows' own combinations (after MIN_CHUNK_ROWS rows)
         order = np.lexsort(width.T[::-1])
-        own = np.prod(width + 4, axis=1)
+        # a row's largest tensor: the innermost level's, its window combinations with that level's 4 specials
+        own = np.prod(width[:, :-1], axis=1) * (width[:, -1] + 4)
         self.chunks: list[Chunk] = []
         cached = 0
         i = 0
@@ -450,7 +490,7 @@ class Operator:
             exact = int(own[order[i]])
             while j < order.size:
                 nxt = np.maximum(top, width[order[j]])
-                padded = (j + 1 - i) * int(np.prod(nxt + 4))
+                padded = (j + 1 - i) * int(np.prod(nxt[:-1])) * int(nxt[-1] + 4)
                 if padded > chunk_elements or (j - i >= MIN_CHUNK_ROWS and padded > PAD_RATIO * (exact + own[order[j]])):
                     break
                 top = nxt
@@ -463,16 +503,19 @@ class Operator:
             g, lo, hi = marginal_boxes(self.el, bounds, noise, cells[rows], actions[rows], sub,
                                        tuple(int(x) for x in top), sub_slots)
             ch = Chunk(self.states[rows], self.states[rows] % self.n_dfa, g, lo, hi)
-            if cached + (j - i) * int(np.prod(top + 4)) <= cache_elements:
+            if cached + (j - i) * int(np.prod(top)) <= cache_elements:
                 ch.index = self._index(ch)
                 cached += ch.index.size
             self.chunks.append(ch)
             i = j
-        self.elements = sum(ch.states.size * int(np.prod([g.shape[1] for g in ch.g])) for ch in self.chunks)
+        # window slot combinations evaluated per sweep (padding included)
+        self.elements = sum(ch.states.size * int(np.prod([g.shape[1] - 4 for g in ch.g])) for ch in self.chunks)
 
-    def _index(self, ch: Chunk) -> np.ndarray:
-        """(R, S_1, …, S_n) product-state index of every slot combination: a state, or n_states for ZERO
-        (value 0), n_states + 1 for OUTSIDE (the problem's outside value). Outside beats merged."""
+    def _index(self, ch: Chunk, full: bool = False) -> np.ndarray:
+        """(R, w_1, …, w_n) product-state index of every window slot combination (n_states on padding: value
+        0, and no mass there). ``full``: (R, S_1, …, S_n) over all slots, with n_states for ZERO (value 0),
+        n_states + 1 for OUTSIDE (the problem's outside value; outside beats merged): the tensor of
+        :func:`recursive_min`, which the evaluation does not build (:func:`window_recursive_min`)."""
         n = len(ch.g)
         R = ch.states.size
         shape_el = self.el.shape
@@ -480,7 +523,8 @@ class Operator:
         outside = np.zeros((R,) + (1,) * n, dtype=bool)
         zero = np.zeros((R,) + (1,) * n, dtype=bool)
         for d in range(n):
-            gd = ch.g[d].reshape((R,) + (1,) * d + (-1,) + (1,) * (n - d - 1))
+            g = ch.g[d] if full else ch.g[d][:, 2:-2]
+            gd = g.reshape((R,) + (1,) * d + (-1,) + (1,) * (n - d - 1))
             outside = outside | (gd == OUTSIDE)
             zero = zero | (gd == ZERO)
             flat = flat * shape_el[d] + np.maximum(gd, 0)
@@ -506,8 +550,8 @@ class Operator:
         ext = np.concatenate([values, [0.0, outside]])
         W = ext[idx]
         if maximise:  # max_p p·W = −min_p p·(−W), level by level
-            return -recursive_min(-W, ch.lo, ch.hi, sound=False)
-        return recursive_min(W, ch.lo, ch.hi, sound=sound)
+            return -window_recursive_min(-W, ch.lo, ch.hi, -outside, sound=False)
+        return window_recursive_min(W, ch.lo, ch.hi, outside, sound=sound)
 
     def bellman(self, values: np.ndarray, outside: float, sound: bool = True) -> np.ndarray:
         """(n_states,) T̃(values) at the live states, ``values`` elsewhere."""

@@ -137,13 +137,15 @@ def line() -> tuple[Partition, PosteriorBounds, np.ndarray]:
 def test_line_assembly_and_value_by_hand() -> None:
     """The 7σ window covers X, so the slots are: below X, (no left rest), cells 0, 1, 2, (no right rest),
     above X; cell 2 reads a, so its product state is (2, q1) = 7 (value 1), cells 0, 1 stay in q0 (states 0,
-    3); outside is index n_states + 1, the empty rests n_states."""
+    3); in the full slot tensor outside is index n_states + 1, the empty rests n_states, and the evaluation
+    indexes the window part only."""
     P, b, noise = line()
     op = D.Operator(P, b, noise, tables_for(P, np.zeros(3, dtype=int)))
     assert op.states.tolist() == [0, 3]
     (ch,) = op.chunks
     assert ch.g[0].tolist() == [[D.OUTSIDE, D.ZERO, 0, 1, 2, D.ZERO, D.OUTSIDE]] * 2
-    assert ch.index is not None and ch.index.tolist() == [[10, 9, 0, 3, 7, 9, 10]] * 2
+    assert op._index(ch, full=True).tolist() == [[10, 9, 0, 3, 7, 9, 10]] * 2
+    assert ch.index is not None and ch.index.tolist() == [[0, 3, 7]] * 2
     assert np.all(ch.hi[0][:, [1, 5]] == 0)
     # T(v) at v(0, q0) = 0.2, v(1, q0) = 0.6 against the rational greedy over the same boxes
     v = np.zeros(op.n_states)
@@ -223,6 +225,29 @@ def test_square_against_rationals(kind: str) -> None:
             W = [[value(int(i), int(j)) for j in g2] for i in g1]
             exact = exact_recursive(W, [fr(ch.lo[0][r]), fr(ch.lo[1][r])], [fr(ch.hi[0][r]), fr(ch.hi[1][r])])
             assert Fraction(float(t[s])) <= exact and float(exact) - t[s] < 1e-13
+
+
+@pytest.mark.parametrize("kind", list(PLANES))
+@pytest.mark.parametrize("outside", [0.0, 1.0])
+def test_window_recursion_is_the_full_recursion(kind: str, outside: float) -> None:
+    """The evaluation's recursion over the window slot combinations (specials appended per level) against
+    :func:`recursive_min` of the full slot tensor: plain floats agree to 1e-15; the sound one is never below
+    the full one's by more than 1e-15 (it replaces the allowance on constant sub-vectors by the exact value)
+    and never above its plain float value."""
+    P, b, noise = plane(kind)
+    op = D.Operator(P, b, noise, tables_for(P, np.arange(P.n_cells) % 2))
+    v = np.random.default_rng(2).random(op.n_states)
+    ext = np.concatenate([v, [0.0, outside]])
+    for ch in op.chunks:
+        full = ext[op._index(ch, full=True)]
+        plain = D.recursive_min(full, ch.lo, ch.hi, sound=False)
+        win = ext[op._index(ch)]
+        assert np.allclose(D.window_recursive_min(win, ch.lo, ch.hi, outside, sound=False), plain, rtol=0, atol=1e-15)
+        sound = D.window_recursive_min(win, ch.lo, ch.hi, outside)
+        assert np.all(sound >= D.recursive_min(full, ch.lo, ch.hi) - 1e-15)
+        assert np.all(sound <= plain)
+        mx = -D.recursive_min(-full, ch.lo, ch.hi, sound=False)
+        assert np.allclose(op.evaluate(ch, v, outside, maximise=True), mx, rtol=0, atol=1e-15)
 
 
 # ---------------------------------------------------------------------------------------------------
