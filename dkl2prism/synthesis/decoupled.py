@@ -95,7 +95,9 @@ Kleene iterates T^k(1_target) are below every T-pre-fixed point, L among them.) 
 such a v' from a candidate: shifted down by η·w (w ≈ the worst expected number of steps, so the strict check
 has a margin ≈ η per state), failing states lowered by a margin relative to their deficit until it passes.
 :func:`decoupled_bounds` runs it on both of its results as a cross-check that does not lean on the run's
-bounds (Dubins φ1: both pass, the certified vector at most 1e-12 below the output).
+bounds (Dubins φ1, 4 × 4,600 splits: both pass in every round; the certified vector is at most 1e-12 below
+the output in the initial round, and up to 0.03 below it at a few thousand states in the refined rounds,
+where the repair lowers states whose strict inequality fails).
 
 Float soundness of T̃ (per level, along the slot axis, L entries): by weak duality, for every λ
     min_{p ∈ B} p·W ≥ g(λ) = λ + Σ_k lo_k (W_k − λ)⁺ − Σ_k hi_k (λ − W_k)⁺
