@@ -160,9 +160,11 @@ class SynthesisConfig:
     # After synthesis, tighten p̌ / p̂ of the SAME strategy with per-dimension ("orthogonally decoupled")
     # transition sets: the successor of one x is a product of 1-D Gaussians, not any distribution within the
     # joint cell intervals (synthesis/decoupled.py). Sound: a monotone iteration from the run's certified bounds
-    # under an operator that is below the true one-step expectation. Opt-in because it costs another pass
-    # over the product per sweep (Dubins 25,600 cells: ≈ 24 s) and helps only where cells are small against
-    # the noise in several dimensions at once (Dubins Q^? 37.93 → 28.35 %; the 2D demo: no change).
+    # under an operator that is below the true one-step expectation. Opt-in because it costs more passes over
+    # the product (Dubins: 6 s on the initial 25,600 cells, 45 s after 4 × 4,600 splits; 5D initial round:
+    # 9 s a sweep, and its iteration creeps) and helps only where cells are small against the noise in
+    # several dimensions at once (Dubins Q^? 37.82 → 28.11 % initially, 14.76 → 9.82 % after four rounds;
+    # the 2D demo: no change).
     decoupled: bool = False
 
     def __post_init__(self) -> None:

@@ -124,8 +124,8 @@ from dkl2prism.strategy import NO_ACTION, StrategyTables
 from dkl2prism.synthesis.bellman import UNIT_ROUNDOFF, gamma, one_minus_up
 
 WINDOW_SIGMAS = 7.0  # the window: elementary intervals within this many standard deviations of the mean range
-CHUNK_ELEMENTS = 1 << 21  # rows per vectorised evaluation: at most about this many slot combinations
-PAD_RATIO = 1.25  # ... padded to at most about this many times its rows' own slot combinations
+CHUNK_ELEMENTS = 1 << 21  # rows per vectorised evaluation: a largest tensor of at most about this many entries
+PAD_RATIO = 1.25  # ... or padded to more than about this many times its rows' own largest tensors
 MIN_CHUNK_ROWS = 64  # ... once it has this many rows (fewer, larger chunks below: numpy's per-call overhead)
 CACHE_ELEMENTS = 1 << 26  # index tensors kept across sweeps: at most about this many entries (int32: 256 MiB)
 MAX_ELEMENTARY = 50_000_000  # elementary boxes of a partition beyond which the decoupled bounds are skipped
@@ -457,8 +457,8 @@ class Operator:
                  chunk_elements: int = CHUNK_ELEMENTS, local: bool = True,
                  cache_elements: int = CACHE_ELEMENTS) -> None:
         """``local``: the local slots (each row's window cut only where a cell boundary crosses it; module
-        docstring); False: the elementary slots (every window interval its own slot; the same bounds up to
-        rounding, for comparison). ``cache_elements``: index tensors kept across sweeps, at most about this
+        docstring); False: the elementary slots (every window interval its own slot: never tighter, up to
+        rounding, and the same on a grid of equal cells; for comparison). ``cache_elements``: index tensors kept across sweeps, at most about this
         many entries in all (the rest are rebuilt at every evaluation)."""
         self.el = elementary_boxes(partition)
         self.n_dfa = int(tables.dfa_delta.shape[0])
@@ -478,8 +478,8 @@ class Operator:
         self.slot_counts = slots.count
         width = slots.count
         # rows of similar slot counts together: lexicographic order of the counts (dimension 0 first), and a
-        # chunk closes at about chunk_elements padded slot combinations, or once padding to its largest count
-        # per dimension would cost more than PAD_RATIO × its rows' own combinations (after MIN_CHUNK_ROWS rows)
+        # chunk closes once its largest tensor (padded to its largest count per dimension) would pass about
+        # chunk_elements entries, or PAD_RATIO × its rows' own (after MIN_CHUNK_ROWS rows)
         order = np.lexsort(width.T[::-1])
         # a row's largest tensor: the innermost level's, its window combinations with that level's 4 specials
         own = np.prod(width[:, :-1], axis=1) * (width[:, -1] + 4)
