@@ -161,7 +161,7 @@ class SynthesisConfig:
     # transition sets: the successor of one x is a product of 1-D Gaussians, not any distribution within the
     # joint cell intervals (synthesis/decoupled.py). Sound: a monotone iteration from the run's certified bounds
     # under an operator that is below the true one-step expectation. Opt-in because it costs more passes over
-    # the product (Dubins: 6 s on the initial 25,600 cells, 45 s after 4 × 4,600 splits; 5D initial round:
+    # the product (Dubins: 5 s on the initial 25,600 cells, 33 s after 4 × 4,600 splits; 5D initial round:
     # 9 s a sweep, and its iteration creeps) and helps only where cells are small against the noise in
     # several dimensions at once (Dubins Q^? 37.82 → 28.11 % initially, 14.76 → 9.82 % after four rounds;
     # the 2D demo: no change).

@@ -96,7 +96,7 @@ such a v' from a candidate: shifted down by η·w (w ≈ the worst expected numb
 has a margin ≈ η per state), failing states lowered by a margin relative to their deficit until it passes.
 :func:`decoupled_bounds` runs it on both of its results as a cross-check that does not lean on the run's
 bounds (Dubins φ1, 4 × 4,600 splits: both pass in every round; the certified vector is at most 1e-12 below
-the output in the initial round, and up to 0.03 below it at a few thousand states in the refined rounds,
+the output in the initial round, and up to 0.05 below it at a few thousand states in the refined rounds,
 where the repair lowers states whose strict inequality fails).
 
 Float soundness of T̃ (per level, along the slot axis, L entries): by weak duality, for every λ
@@ -458,8 +458,8 @@ class Operator:
                  cache_elements: int = CACHE_ELEMENTS) -> None:
         """``local``: the local slots (each row's window cut only where a cell boundary crosses it; module
         docstring); False: the elementary slots (every window interval its own slot: never tighter, up to
-        rounding, and the same on a grid of equal cells; for comparison). ``cache_elements``: index tensors kept across sweeps, at most about this
-        many entries in all (the rest are rebuilt at every evaluation)."""
+        rounding, and the same on a grid of equal cells; for comparison). ``cache_elements``: index tensors
+        kept across sweeps, at most about this many entries in all (the rest are rebuilt at every evaluation)."""
         self.el = elementary_boxes(partition)
         self.n_dfa = int(tables.dfa_delta.shape[0])
         self.tables = tables
@@ -493,7 +493,8 @@ class Operator:
             while j < order.size:
                 nxt = np.maximum(top, width[order[j]])
                 padded = (j + 1 - i) * int(np.prod(nxt[:-1])) * int(nxt[-1] + 4)
-                if padded > chunk_elements or (j - i >= MIN_CHUNK_ROWS and padded > PAD_RATIO * (exact + own[order[j]])):
+                wasteful = j - i >= MIN_CHUNK_ROWS and padded > PAD_RATIO * (exact + own[order[j]])
+                if padded > chunk_elements or wasteful:
                     break
                 top = nxt
                 exact += int(own[order[j]])

@@ -188,7 +188,6 @@ def plane(kind: str) -> tuple[Partition, PosteriorBounds, np.ndarray]:
 
 
 DRIFTS = np.array([[0.3, 0.3], [0.1, 0.4]])
-NOISE_SD = 0.2
 
 
 @pytest.mark.parametrize("kind", list(PLANES))
