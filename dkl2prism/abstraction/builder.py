@@ -304,39 +304,16 @@ def build_rows(
     shared = _RowsShared(_grid_index(partition), N, noise, float(truncation), R)
     ranges = chunk_ranges(C)
     chunks = ((s * A, bounds.take(slice(s, e))) for s, e in ranges)  # built as they are sent
-    counts, col, lo, hi, lump_hi = (_Growing(np.int64), _Growing(np.int64), _Growing(np.float64),
-                                    _Growing(np.float64), _Growing(np.float64))
-    n_candidates = 0
-    n_dropped = 0
+    out = _GrowingRows()
     for (_, e), piece in zip(ranges, (executor or SERIAL).map(_rows_of_cells, chunks, shared)):
-        arrays, n_cand, n_drop = piece
-        for out, arr in zip((counts, col, lo, hi, lump_hi), arrays):
-            out.append(arr)
-        del piece, arrays
-        n_candidates += n_cand
-        n_dropped += n_drop
-        if col.size > MAX_TRANSITIONS:
-            _too_many_transitions(col.size, e * A, R, _rows(bounds.mean_hi[:, :e] - bounds.mean_lo[:, :e]),
-                                  shared.index.step)
+        out.append(*piece)
+        del piece
+        if out.n_transitions > MAX_TRANSITIONS:
+            _too_many_transitions(out.n_transitions, e * A, R,
+                                  _rows(bounds.mean_hi[:, :e] - bounds.mean_lo[:, :e]), shared.index.step)
         if progress is not None:
             progress(f"transition rows {e * A}/{R} ({100.0 * e * A / max(R, 1):.0f} %)", e * A, R)
-    row_ptr = np.concatenate([[0], np.cumsum(counts.array())]).astype(np.int64)
-    return RowBlock(
-        cells=cell_ids,
-        n_actions=A,
-        n_cells=N,
-        row_ptr=row_ptr,
-        col=col.array(),
-        lo=lo.array(),
-        hi=hi.array(),
-        lump_hi=lump_hi.array(),
-        bounds=bounds,
-        noise_var=noise,
-        truncation=float(truncation),
-        n_candidates=n_candidates,
-        n_dropped=n_dropped,
-        seconds=time.perf_counter() - t0,
-    )
+    return out.block(cell_ids, A, N, bounds, noise, float(truncation), time.perf_counter() - t0)
 
 
 @dataclass(frozen=True)
@@ -435,6 +412,36 @@ class _Growing:
         grow it once more for the special states' rows)."""
         self._a.resize(self.size, refcheck=False)
         return self._a
+
+
+class _GrowingRows:
+    """The rows of a call gathered chunk by chunk, in row order: per-row counts and lump bounds, per-entry
+    col, lo, hi (each a :class:`_Growing`), and the candidates and drops counted; :meth:`block` makes the
+    :class:`RowBlock` of them without copying the entries."""
+
+    def __init__(self) -> None:
+        self._fields = (_Growing(np.int64), _Growing(np.int64), _Growing(np.float64), _Growing(np.float64),
+                        _Growing(np.float64))  # counts, col, lo, hi, lump_hi
+        self.n_candidates = 0
+        self.n_dropped = 0
+
+    @property
+    def n_transitions(self) -> int:
+        return self._fields[1].size
+
+    def append(self, arrays: tuple[np.ndarray, ...], n_candidates: int, n_dropped: int) -> None:
+        for out, arr in zip(self._fields, arrays):
+            out.append(arr)
+        self.n_candidates += n_candidates
+        self.n_dropped += n_dropped
+
+    def block(self, cells: np.ndarray, n_actions: int, n_cells: int, bounds: PosteriorBounds, noise: np.ndarray,
+              truncation: float, seconds: float) -> RowBlock:
+        counts, col, lo, hi, lump_hi = (f.array() for f in self._fields)
+        return RowBlock(cells=cells, n_actions=n_actions, n_cells=n_cells,
+                        row_ptr=np.concatenate([[0], np.cumsum(counts)]).astype(np.int64), col=col, lo=lo, hi=hi,
+                        lump_hi=lump_hi, bounds=bounds, noise_var=noise, truncation=truncation,
+                        n_candidates=self.n_candidates, n_dropped=self.n_dropped, seconds=seconds)
 
 
 def _too_many_transitions(n_kept: int, rows_done: int, n_rows: int, mean_width: np.ndarray, step: np.ndarray) -> None:
@@ -888,40 +895,21 @@ def rebuild_after_split(
     if keep_new.size == 0:
         return build_rows(partition, None, bounds, noise, truncation, progress, executor)
 
-    counts, col, lo, hi, lump_hi = (_Growing(np.int64), _Growing(np.int64), _Growing(np.float64),
-                                    _Growing(np.float64), _Growing(np.float64))
-    n_candidates = n_dropped = 0
+    out = _GrowingRows()
     for e, piece, n_cand, n_drop in _rebuilt_pieces(old, partition, parent, new_of_old, reuse_cell, bounds,
                                                     noise, float(truncation), executor):
-        for out, arr in zip((counts, col, lo, hi, lump_hi), piece):
-            out.append(arr)
+        out.append(piece, n_cand, n_drop)
         del piece
-        n_candidates += n_cand
-        n_dropped += n_drop
-        if col.size > MAX_TRANSITIONS:
+        if out.n_transitions > MAX_TRANSITIONS:
             raise ImdpError(
-                f"the refined abstraction would have more than {MAX_TRANSITIONS:,} transitions ({col.size:,} after "
-                f"{e:,} of {N_new:,} cells; about 16 GB for the product and Storm); refine fewer cells per round "
-                "(--refine-count)"
+                f"the refined abstraction would have more than {MAX_TRANSITIONS:,} transitions "
+                f"({out.n_transitions:,} after {e:,} of {N_new:,} cells; about 16 GB for the product and Storm); "
+                "refine fewer cells per round (--refine-count)"
             )
         if progress is not None:
             progress(f"transition rows {e * A}/{N_new * A} ({100.0 * e / max(N_new, 1):.0f} %)", e * A, N_new * A)
-    return RowBlock(
-        cells=np.arange(N_new, dtype=np.int64),
-        n_actions=A,
-        n_cells=N_new,
-        row_ptr=np.concatenate([[0], np.cumsum(counts.array())]).astype(np.int64),
-        col=col.array(),
-        lo=lo.array(),
-        hi=hi.array(),
-        lump_hi=lump_hi.array(),
-        bounds=bounds,
-        noise_var=noise,
-        truncation=float(truncation),
-        n_candidates=n_candidates,
-        n_dropped=n_dropped,
-        seconds=time.perf_counter() - t0,
-    )
+    return out.block(np.arange(N_new, dtype=np.int64), A, N_new, bounds, noise, float(truncation),
+                     time.perf_counter() - t0)
 
 
 def _rows_touching(old: RowBlock, split_old: np.ndarray, entries_per_slice: int = 1 << 22) -> np.ndarray:
