@@ -1,6 +1,9 @@
 """Reproduce the paper's synthesis experiments (Table III and the 2D / 5D results) and time every stage.
 
-    .venv/bin/python benchmarks/paper_tables.py [--only dubins-s-dkl,...] [--validate]
+    .venv/bin/python benchmarks/paper_tables.py [--only dubins-s-dkl,...] [--validate] [--workers N] [--runs DIR]
+
+--workers N runs the bounding stages on a local Dask cluster of N workers (the same bits, issue 16); --runs
+puts the run directories under DIR (default runs/bench; an empty DIR measures a run from scratch).
 
 Writes benchmarks/results/<experiment>.json: the run's summary.json fields plus `validation`.
 """
@@ -47,6 +50,8 @@ def main() -> None:
     ap.add_argument("--only", default=",".join(EXPERIMENTS))
     ap.add_argument("--validate", action="store_true")
     ap.add_argument("--refinements", type=int)
+    ap.add_argument("--workers", type=int, help="bounding stages on a local Dask cluster of this many workers")
+    ap.add_argument("--runs", default=str(ROOT / "runs" / "bench"), help="parent of the run directories")
     args = ap.parse_args()
     out_dir = ROOT / "benchmarks" / "results"
     out_dir.mkdir(parents=True, exist_ok=True)
@@ -60,7 +65,9 @@ def main() -> None:
             task = replace(task, method=replace(task.method, synthesis=replace(task.synthesis,
                                                                           no_guarantee_action=rule[0])))
         task = task.with_refinement(n_ref if args.refinements is None else args.refinements, count)
-        run_dir = ROOT / "runs" / "bench" / name
+        if args.workers:
+            task = task.with_compute(scheduler="local", workers=args.workers)
+        run_dir = Path(args.runs) / name
         t0 = time.perf_counter()
         try:
             run = run_task(task, run_dir, Reporter(verbose=True, stream=sys.stderr))
@@ -81,6 +88,7 @@ def main() -> None:
         print(summary_table(run.summary))
         result = dict(run.summary)
         result["wall_s"] = wall
+        result["compute"] = {"scheduler": task.compute.scheduler, "workers": task.compute.workers}
         result["peak_rss_gb"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1e6
         result["machine"] = f"{platform.machine()}, {__import__('os').cpu_count()} cores, {platform.python_version()}"
         if args.validate:
