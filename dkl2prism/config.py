@@ -172,9 +172,26 @@ class SynthesisConfig:
     # several dimensions at once (Dubins Q^? 37.82 → 28.11 % initially, 14.76 → 9.82 % after four rounds;
     # the 2D demo: no change).
     decoupled: bool = False
+    # The decoupled step's budget per reachability problem (success, failure): at most this many sweeps of its
+    # monotone iteration, fewer once no value moves by more than `decoupled_tolerance` in a sweep. Every iterate
+    # is a sound bound (synthesis/decoupled.py), so a cap only leaves some tightening undone. The defaults are
+    # the step's own (200, 1e-9): Dubins stops by the tolerance after 10-20 sweeps. 5D's iteration creeps
+    # (8-9 s a sweep, still 1e-4 a sweep after 40), nearly all of its gain in the first 10 sweeps.
+    decoupled_sweeps: int = 200
+    decoupled_tolerance: float = 1e-9
+    # Also run the strict certificate on the decoupled results, a cross-check that does not use the run's
+    # bounds (its outcome goes into the record). The bounds are the monotone iteration's either way, sound by
+    # its own argument; off saves its cost (5D initial round: 154 s, against 8-9 s a sweep).
+    decoupled_check: bool = True
 
     def __post_init__(self) -> None:
         _check_fields(self, "synthesis")
+        if self.decoupled_sweeps < 1:
+            raise ConfigError(f"synthesis.decoupled_sweeps must be ≥ 1 (sweeps per problem of the decoupled "
+                              f"step), got {self.decoupled_sweeps}")
+        if not 0 <= self.decoupled_tolerance < 1:  # NaN fails the comparison too
+            raise ConfigError(f"synthesis.decoupled_tolerance must be in [0, 1) (0: run all decoupled_sweeps), "
+                              f"got {self.decoupled_tolerance}")
         if not 0 < self.threshold <= 1:
             raise ConfigError(f"synthesis.threshold must be in (0, 1], got {self.threshold}")
         if not 0 < self.precision < 1:

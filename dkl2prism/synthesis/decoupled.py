@@ -83,7 +83,10 @@ stays ≤ L at every sweep, Gauss–Seidel order included (each update reads onl
 failure problem starts from 1 − p̂ rounded down (≤ the certified lower bound of the failure probability the
 engine computed p̂ from, ≤ the true one), and p̂_out = 1 − its result rounded up. This needs nothing beyond
 the run's own certificate (in particular not that the joint IMDP's intervals are products of these factors),
-and the output is never worse than the run's bounds.
+and the output is never worse than the run's bounds. Since every iterate is ≤ L, the iteration may stop after
+any number of sweeps (the budget: ``sweeps`` and ``tol`` of :func:`decoupled_bounds`, synthesis.decoupled_sweeps
+and decoupled_tolerance): a cap costs tightness, never soundness. Nor does the soundness of the output rest on
+the independent certificate below; that one is a cross-check (synthesis.decoupled_check).
 
 Independent certificate (:func:`check_lower_certificate`; no graph condition, no use of the run's bounds).
 If v' ∈ [0, 1], v' = 1 on the target, v' = 0 at every other fixed state, and a float-sound lower bound of
@@ -130,8 +133,8 @@ MIN_CHUNK_ROWS = 64  # ... once it has this many rows (fewer, larger chunks belo
 CACHE_ELEMENTS = 1 << 26  # index tensors kept across sweeps: at most about this many entries (int32: 256 MiB)
 MAX_ELEMENTARY = 50_000_000  # elementary boxes of a partition beyond which the decoupled bounds are skipped
 OUTSIDE, ZERO = -1, -2  # slot codes: outside X; merged / padding (value 0)
-SWEEPS = 200  # default sweep budget of the monotone iteration
-TOLERANCE = 1e-9  # ... which stops once no value moves by more than this in a sweep
+SWEEPS = 200  # default sweep budget of the monotone iteration (synthesis.decoupled_sweeps' default)
+TOLERANCE = 1e-9  # ... which stops once no value moves by more than this in a sweep (decoupled_tolerance's)
 INDEPENDENT_STEP_SWEEPS = 8  # sweeps of the expected steps w (the certificate's shift direction) in decoupled_bounds
 
 
@@ -662,6 +665,10 @@ def decoupled_bounds(partition: Partition, bounds: PosteriorBounds, noise: np.nd
     monotonicity alone (Kleene: T^k(0) ≤ lfp), and the output, still combined with the tables' bounds, is as
     uncertified as they are (the record says so).
 
+    ``sweeps``, ``tol``: the monotone iteration's budget per problem (at most ``sweeps`` sweeps, fewer once no
+    value moves by more than ``tol`` in one); every iterate is a bound, so the cap only costs tightness. The
+    record's "sweeps" says how many ran per problem (lower, upper), "capped" whether the budget stopped it.
+
     ``independent``: also run the strict certificate (:func:`certify_lower`, which does not use the run's
     bounds) on both results; the record's "independent" says whether each passed, how many states its repair
     lowered and by how much at most the certified vector lies below the output (the η·w shift, ~1e-12). The
@@ -676,6 +683,7 @@ def decoupled_bounds(partition: Partition, bounds: PosteriorBounds, noise: np.nd
                             "skipped": str(e)}
     t_op = time.perf_counter() - t0
     lo0 = np.nan_to_num(p_lo.reshape(-1), nan=0.0)
+    t_it = time.perf_counter()
     succ = op.problem(failure=False)
     v, sweeps_lo, change_lo = op.iterate(lo0 if certified else np.zeros_like(lo0), succ, sweeps, tol)
     # 1 − p̂ rounded down is ≤ the certified failure lower bound p̂ was made from (p̂ = that rounded up from 1 − it)
@@ -684,6 +692,7 @@ def decoupled_bounds(partition: Partition, bounds: PosteriorBounds, noise: np.nd
     y0 = np.where(hi0 >= 0.5, y0, np.nextafter(y0, -np.inf)).clip(0.0, 1.0)  # exact for p̂ ≥ 1/2 (Sterbenz)
     fail = op.problem(failure=True)
     y, sweeps_hi, change_hi = op.iterate(y0 if certified else np.zeros_like(y0), fail, sweeps, tol)
+    t_it = time.perf_counter() - t_it
     check: dict[str, Any] = {}
     if independent:
         t1 = time.perf_counter()
@@ -703,6 +712,9 @@ def decoupled_bounds(partition: Partition, bounds: PosteriorBounds, noise: np.nd
     raised = int(np.sum(new_lo[live] > tables.p_lo[live])) + int(np.sum(new_hi[live] < tables.p_hi[live]))
     record = {"certified": bool(certified), "states_raised": raised, "seconds": time.perf_counter() - t0,
               "sweeps": [sweeps_lo, sweeps_hi], "last_change": [change_lo, change_hi],
+              # the sweep budget, not the tolerance, stopped the problem's iteration (its output still sound)
+              "capped": [bool(change_lo > tol), bool(change_hi > tol)], "max_sweeps": int(sweeps),
+              "tolerance": float(tol), "iteration_s": t_it,
               "rows": int(op.states.size), "chunks": len(op.chunks), "slot_combinations": int(op.elements),
               "operator_s": t_op}
     if independent:

@@ -97,7 +97,10 @@ def _decoupled(task: Task, partition: Partition, dfa: Any, bounds: Any, strategy
 
     tables = strategy_tables(task, partition, dfa, RoundStrategy(strategy, p_lo, p_hi, 0, {}))
     noise = np.asarray(task.system.noise_var, dtype=np.float64)
-    new_lo, new_hi, rec = decoupled_bounds(partition, bounds, noise, tables, certified=certified)
+    cfg = task.synthesis
+    new_lo, new_hi, rec = decoupled_bounds(partition, bounds, noise, tables, sweeps=cfg.decoupled_sweeps,
+                                           tol=cfg.decoupled_tolerance, certified=certified,
+                                           independent=cfg.decoupled_check)
     cells = np.arange(partition.n_cells)
     s0 = tables.initial_dfa_state(cells)
     thr, vol = task.synthesis.threshold, partition.volumes
@@ -107,8 +110,9 @@ def _decoupled(task: Task, partition: Partition, dfa: Any, bounds: Any, strategy
                     "q_maybe": float(vol[~yes & ~no].sum() / total)}
     if progress is not None:
         ind = rec.get("independent", {})
-        progress(f"decoupled bounds: {rec['states_raised']} product states tightened in {rec['seconds']:.1f} s; "
-                 f"independent certificate: lower {ind.get('lower')}, upper {ind.get('upper')}")
+        progress(f"decoupled bounds: {rec['states_raised']} product states tightened in {rec['seconds']:.1f} s "
+                 f"({_sweeps_text(rec)}); independent certificate: "
+                 + (f"lower {ind.get('lower')}, upper {ind.get('upper')}" if ind else "not run"))
     return new_lo, new_hi, rec
 
 
@@ -133,8 +137,18 @@ def report_synthesis(record: dict[str, Any], rep: Reporter) -> None:
             also = (f"; the strict certificate {'also holds' if ok else 'does NOT hold'} without the run's bounds "
                     f"({ind['lower']['lowered'] + ind['upper']['lowered']} states lowered by its repair)")
         rep.info(f"  decoupled bounds: {dec['states_raised']} product states tightened in {dec['seconds']:.1f} s "
-                 f"(joint IMDP: Q^yes {100 * dec['joint']['q_yes']:.2f} %, Q^? {100 * dec['joint']['q_maybe']:.2f} %)"
-                 + also)
+                 f"({_sweeps_text(dec)}; joint IMDP: Q^yes {100 * dec['joint']['q_yes']:.2f} %, "
+                 f"Q^? {100 * dec['joint']['q_maybe']:.2f} %)" + also)
+
+
+def _sweeps_text(dec: dict[str, Any]) -> str:
+    """How the decoupled step's two iterations ended, e.g. "sweeps 10 / 7, the lower one stopped by the cap of 10"."""
+    if "sweeps" not in dec:  # skipped (too many elementary boxes)
+        return "skipped"
+    lo, hi = dec["sweeps"]
+    capped = [name for name, c in zip(("lower", "upper"), dec.get("capped", (False, False))) if c]
+    tail = f", {' and '.join(capped)} stopped by the cap of {dec['max_sweeps']}" if capped else ""
+    return f"sweeps {lo} / {hi}{tail}"
 
 
 def strategy_tables(task: Task, partition: Partition, dfa: Any, result: RoundStrategy) -> StrategyTables:

@@ -379,20 +379,33 @@ def test_certificate_accepts_a_shifted_fixed_point_and_rejects_a_too_high_vector
 # Soundness by simulation of the known system
 
 
+@pytest.mark.parametrize("capped", [False, True], ids=["converged", "capped"])
 @pytest.mark.parametrize("kind", list(PLANES))
-def test_bounds_hold_in_simulation(kind: str) -> None:
+def test_bounds_hold_in_simulation(kind: str, capped: bool) -> None:
     """Start from the trivial run bounds 0 / 1; the decoupled p̌, p̂ of every cell's initial product state
     must contain the empirical success rate of the true system (x + drift_σ + N(0, sd²)) from uniform
-    points of the cell, up to a Wilson interval at α = 1e-4 (many cells). "corner": local slots that merge."""
+    points of the cell, up to a Wilson interval at α = 1e-4 (many cells). "corner": local slots that merge.
+    "capped": the iteration stopped by a budget of 3 sweeps (tolerance 0) and without the strict certificate
+    (synthesis.decoupled_sweeps / decoupled_check): looser than the converged bounds, still bounds."""
     P, b, noise = plane(kind)
     side, goal, sd = PLANES[kind]
     actions = np.arange(P.n_cells) % 2
     tables = tables_for(P, actions)
-    p_lo, p_hi, rec = D.decoupled_bounds(P, b, noise, tables, sweeps=2000, tol=1e-14)
+    if capped:
+        full_lo, full_hi, _ = D.decoupled_bounds(P, b, noise, tables, sweeps=2000, tol=1e-14, independent=False)
+        p_lo, p_hi, rec = D.decoupled_bounds(P, b, noise, tables, sweeps=3, tol=0.0, independent=False)
+        assert rec["sweeps"] == [3, 3] and rec["capped"] == [True, True] and rec["max_sweeps"] == 3
+        assert "independent" not in rec and rec["iteration_s"] >= 0
+        ok = ~np.isnan(full_lo)
+        assert np.all(p_lo[ok] <= full_lo[ok]) and np.all(p_hi[ok] >= full_hi[ok])  # the iterates only climb
+        assert np.any(p_lo[ok] < full_lo[ok])  # the cap did stop it early
+    else:
+        p_lo, p_hi, rec = D.decoupled_bounds(P, b, noise, tables, sweeps=2000, tol=1e-14)
+        assert rec["capped"] == [False, False] and max(rec["sweeps"]) < 2000
+        ind = rec["independent"]
+        assert ind["lower"]["passed"] and ind["upper"]["passed"]
+        assert ind["lower"]["max_shortfall"] < 1e-9 and ind["upper"]["max_shortfall"] < 1e-9
     assert rec["certified"] and rec["states_raised"] > 0
-    ind = rec["independent"]
-    assert ind["lower"]["passed"] and ind["upper"]["passed"]
-    assert ind["lower"]["max_shortfall"] < 1e-9 and ind["upper"]["max_shortfall"] < 1e-9
     live = tables.strategy[:, 0] >= 0
     assert np.all(p_lo[live, 0] <= p_hi[live, 0])
     assert p_lo[live, 0].max() > 0.05 and p_hi[live, 0].min() < 0.95  # not trivial
@@ -426,9 +439,39 @@ def test_bounds_hold_in_simulation(kind: str) -> None:
 
 
 def test_setting_is_validated() -> None:
-    assert SynthesisConfig().decoupled is False
+    cfg = SynthesisConfig()
+    assert cfg.decoupled is False
+    # the defaults are the step's own budget (Dubins' behaviour before the setting existed)
+    assert (cfg.decoupled_sweeps, cfg.decoupled_tolerance, cfg.decoupled_check) == (D.SWEEPS, D.TOLERANCE, True)
     with pytest.raises(ConfigError, match="decoupled"):
         SynthesisConfig(decoupled="yes")  # type: ignore[arg-type]
+    for bad in (0, -3):
+        with pytest.raises(ConfigError, match="decoupled_sweeps must be ≥ 1"):
+            SynthesisConfig(decoupled_sweeps=bad)
+    for wrong_type in (2.5, "10", True):
+        with pytest.raises(ConfigError, match="decoupled_sweeps"):
+            SynthesisConfig(decoupled_sweeps=wrong_type)  # type: ignore[arg-type]
+    for bad_tol in (-1e-9, 1.0, float("nan"), float("inf")):
+        with pytest.raises(ConfigError, match=r"decoupled_tolerance must be in \[0, 1\)"):
+            SynthesisConfig(decoupled_tolerance=bad_tol)
+    with pytest.raises(ConfigError, match="decoupled_tolerance"):
+        SynthesisConfig(decoupled_tolerance="small")  # type: ignore[arg-type]
+    with pytest.raises(ConfigError, match="decoupled_check"):
+        SynthesisConfig(decoupled_check=1)  # type: ignore[arg-type]
+    ok = SynthesisConfig(decoupled_sweeps=10, decoupled_tolerance=0, decoupled_check=False)
+    assert ok.decoupled_tolerance == 0.0 and isinstance(ok.decoupled_tolerance, float)
+
+
+def test_budget_enters_the_stage_key() -> None:
+    """The sweep budget, tolerance and check change the synthesis stage's results or record: part of its key."""
+    from dkl2prism.synthesis.stage import SynthesisInputs, SynthesisStage
+
+    task = load_task(TINY)
+    keys = set()
+    for change in ({}, {"decoupled_sweeps": 10}, {"decoupled_tolerance": 1e-6}, {"decoupled_check": False}):
+        t = task._with_method(synthesis=dataclasses.replace(task.synthesis, decoupled=True, **change))
+        keys.add(SynthesisStage().key(SynthesisInputs(t, None, "imdp-key", None)))  # type: ignore[arg-type]
+    assert len(keys) == 4
 
 
 @pytest.fixture(scope="module")
@@ -456,6 +499,26 @@ def test_tiny_run_never_worse_and_recorded(tiny_pair: tuple[Path, Path]) -> None
     assert rec["joint"]["q_yes"] == pytest.approx(r0["q_yes"])
     assert rec["joint"]["q_maybe"] == pytest.approx(r0["q_maybe"])
     assert all("decoupled" in r["synthesis"] for r in s_dec["rounds"])  # every round, the refined one included
+
+
+def test_tiny_run_capped_without_check(tmp_path: Path) -> None:
+    """synthesis.decoupled_sweeps = 1 and decoupled_check = false reach the step: one sweep per problem, the
+    cap says it stopped the iteration, no strict certificate; the bounds are still never worse than the joint
+    ones, and the run's report says how the iteration ended."""
+    import io
+
+    task = load_task(TINY)
+    on = task._with_method(synthesis=dataclasses.replace(task.synthesis, decoupled=True, decoupled_sweeps=1,
+                                                         decoupled_tolerance=0.0, decoupled_check=False))
+    out = io.StringIO()
+    dkl2prism.run_task(on, tmp_path / "run", Reporter(stream=out), plots=False)
+    d0 = json.loads((tmp_path / "run" / "summary.json").read_text())["rounds"][0]
+    rec = d0["synthesis"]["decoupled"]
+    assert rec["sweeps"] == [1, 1] and rec["max_sweeps"] == 1 and rec["tolerance"] == 0.0
+    assert rec["capped"] == [rec["last_change"][0] > 0, rec["last_change"][1] > 0]
+    assert "independent" not in rec
+    assert d0["q_yes"] >= rec["joint"]["q_yes"] and d0["q_maybe"] <= rec["joint"]["q_maybe"] + 1e-12
+    assert "sweeps 1 / 1" in out.getvalue()
 
 
 def test_refined_tiny_round_never_worse(tiny_pair: tuple[Path, Path]) -> None:
