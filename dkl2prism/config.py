@@ -168,9 +168,9 @@ class SynthesisConfig:
     # joint cell intervals (synthesis/decoupled.py). Sound: a monotone iteration from the run's certified bounds
     # under an operator that is below the true one-step expectation. Opt-in because it costs more passes over
     # the product (Dubins: 5 s on the initial 25,600 cells, 33 s after 4 × 4,600 splits; 5D initial round:
-    # 9 s a sweep, and its iteration creeps) and helps only where cells are small against the noise in
-    # several dimensions at once (Dubins Q^? 37.82 → 28.11 % initially, 14.76 → 9.82 % after four rounds;
-    # the 2D demo: no change).
+    # 4-9 s a sweep, and its iteration creeps: capped there, decoupled_sweeps) and helps only where cells are
+    # small against the noise in several dimensions at once (5D: Q^? 37.20 → 28.09 % initially; Dubins Q^?
+    # 37.82 → 28.11 % initially, 14.76 → 9.82 % after four rounds; the 2D demo: no change).
     decoupled: bool = False
     # The decoupled step's budget per reachability problem (success, failure): at most this many sweeps of its
     # monotone iteration, fewer once no value moves by more than `decoupled_tolerance` in a sweep. Every iterate
