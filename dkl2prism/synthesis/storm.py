@@ -59,11 +59,6 @@ DEFAULT_PRECISION = 1e-6
 # Storm's precision for the strategy the engine starts from: on the demo product 0.21 s at 1e-3 against
 # 34.5 s at 1e-6, and the improved strategy is the same either way (BENCHMARKS.md)
 DEFAULT_STORM_PRECISION = 1e-3
-# Entries with an upper bound below this are lumped into "truncated" in the model Storm gets. Off by default:
-# measured on the demo, Dubins and 5D products (BENCHMARKS.md, "A smaller model for Storm") every threshold
-# that shrinks Storm's model perturbs its strategy at hundreds of near-tied states, and the improvement that
-# repairs them (4-8 rounds instead of 1 on Dubins and 5D) costs more than Storm saves; p̌ and Q^yes stay the same.
-DEFAULT_STORM_PRUNE = 0.0
 ENGINES = ("certified", "storm")
 BUILD_CHUNK_ENTRIES = 1 << 20  # entries handed to Storm's matrix builder per call (bounds the Python temporaries)
 UMB_FROM_TRANSITIONS = 1_000_000  # builder "auto": Storm's binary importer from this size (≈ 10× faster)
@@ -583,7 +578,10 @@ def synthesize(
     no_guarantee_action: str = "storm",
     engine: str = "certified",
     storm_precision: float | None = None,
-    storm_prune: float | None = None,
+    # 0 = Storm sees the full product. Off by default: measured on the demo, Dubins and 5D products (BENCHMARKS.md,
+    # "A smaller model for Storm") every threshold that shrinks Storm's model perturbs its strategy at hundreds of
+    # near-tied states, and the improvement that repairs them (4-8 rounds instead of 1) costs more than Storm saves
+    storm_prune: float = 0.0,
 ) -> SynthesisResult:
     """Robust strategy maximising the worst-case probability of satisfying φ, its certified bounds p̌ ≤ p̂,
     and a certified upper bound p* of the best any strategy can guarantee (module docstring).
@@ -595,8 +593,7 @@ def synthesize(
     ("auto": "umb" from UMB_FROM_TRANSITIONS transitions). ``no_guarantee_action``: "storm" keeps the
     strategy everywhere; "lowest" takes the lowest-index action where p* ≤ ``precision``, i.e. where no
     action guarantees more (:func:`lowest_rows_where_hopeless`). ``storm_prune``: Storm's model has the
-    entries with an upper bound below it lumped into "truncated" (module docstring; 0: the full product;
-    None: DEFAULT_STORM_PRUNE (0) with the "certified" engine, 0 with "storm", whose strategy is not improved).
+    entries with an upper bound below it lumped into "truncated" (module docstring; 0: the full product).
     """
     from dkl2prism.synthesis.bellman import Rows
     from dkl2prism.synthesis.certified import certified_synthesis
@@ -609,8 +606,6 @@ def synthesize(
     if storm_precision is None:
         storm_precision = DEFAULT_STORM_PRECISION if engine == "certified" else precision
     _check_precision(storm_precision, "Storm precision")
-    if storm_prune is None:
-        storm_prune = DEFAULT_STORM_PRUNE if engine == "certified" else 0.0
     storm_prune = check_prune_threshold(storm_prune)
     if no_guarantee_action not in NO_GUARANTEE_ACTIONS:
         raise ConfigError(f"no_guarantee_action must be one of {', '.join(map(repr, NO_GUARANTEE_ACTIONS))}, "

@@ -5,6 +5,7 @@ certified p̌ either way where the improvement converges, and clear errors for b
 from __future__ import annotations
 
 import dataclasses
+import inspect
 import shutil
 from fractions import Fraction
 
@@ -164,7 +165,8 @@ def test_the_certified_p_lo_is_the_same_with_and_without_pruning(seed):
 
 def test_pruning_is_off_by_default_and_the_record_says_what_storm_got():
     full = tailed_product(1)
-    assert storm.DEFAULT_STORM_PRUNE == SynthesisConfig().storm_prune == 0.0  # measured: it does not pay (BENCHMARKS)
+    default = inspect.signature(synthesize).parameters["storm_prune"].default
+    assert default == SynthesisConfig().storm_prune == 0.0  # measured: it does not pay (BENCHMARKS)
     rec = synthesize(full).record()["storm_model"]
     assert rec == {"states": full.n_states, "choices": full.n_rows, "transitions": full.n_transitions,
                    "pruned_below": 0.0, "entries_pruned": 0}
