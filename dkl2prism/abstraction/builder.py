@@ -554,34 +554,22 @@ def _rows_chunk(
     truncation: float,
 ) -> tuple[tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray], int, int]:
     Rc, n = g0.shape
-    # 1-D mass tables: for row r and dimension d, the bounds on every distinct cell interval of the
-    # grid intervals g0..g1 (padded to the chunk's widest range; padding entries are never gathered).
+    # 1-D mass tables: for row r and dimension d, the bounds on the distinct cell intervals of the grid
+    # intervals g0..g1, at position r·width[d] + j (padded to the chunk's widest range)
     i0 = np.stack([index.start[d][g0[:, d]] for d in range(n)], axis=1)
     i1 = np.stack([index.start[d][g1[:, d] + 1] for d in range(n)], axis=1)
     width = (i1 - i0).max(axis=0)
-    t_lo: list[np.ndarray] = []
-    t_hi: list[np.ndarray] = []
-    for d in range(n):  # loop over dimensions only
-        j = np.minimum(i0[:, d, None] + np.arange(width[d]), index.u_lo[d].shape[0] - 1)
-        lo_d, hi_d = _interval_bounds_from_sigma(
-            index.u_lo[d][j],
-            index.u_hi[d][j],
-            m_lo[:, d, None],
-            m_hi[:, d, None],
-            s_lo[:, d, None],
-            s_hi[:, d, None],
-            floor=0.0,  # a product of factors floored at TINY would not be a lower bound
-        )
-        t_lo.append(lo_d.reshape(-1))
-        t_hi.append(hi_d.reshape(-1))
-
-    if index.plain:
+    if index.plain:  # every position is gathered by the outer product
+        t_lo, t_hi = _mass_tables(index, i0, width, m_lo, m_hi, s_lo, s_hi, None)
         rk, ck, hk, lk, dropped_sum, dropped_cnt, n_candidates = _candidates_dense(
             index, g0, g1, i1 - i0, width, t_lo, t_hi, truncation
         )
     else:
+        rr, cell = _enumerate_candidates(index, g0, g1)
+        pos = [rr * int(width[d]) + (index.iv[cell, d] - i0[rr, d]) for d in range(n)]
+        t_lo, t_hi = _mass_tables(index, i0, width, m_lo, m_hi, s_lo, s_hi, pos)
         rk, ck, hk, lk, dropped_sum, dropped_cnt, n_candidates = _candidates_gather(
-            index, N, g0, g1, i0, width, t_lo, t_hi, truncation
+            N, Rc, rr, cell, pos, t_lo, t_hi, truncation
         )
     # Successors whose certified lower bound is below the smallest normal double (the outside state
     # included) join the lump instead of being stored with a raised lower bound (module docstring).
@@ -637,6 +625,60 @@ def _rows_chunk(
     return (counts, col, lo, hi_out, lump_hi), n_candidates, n_dropped
 
 
+def _mass_tables(
+    index: _GridIndex,
+    i0: np.ndarray,
+    width: np.ndarray,
+    m_lo: np.ndarray,
+    m_hi: np.ndarray,
+    s_lo: np.ndarray,
+    s_hi: np.ndarray,
+    needed: list[np.ndarray] | None,
+) -> tuple[list[np.ndarray], list[np.ndarray]]:
+    """Per dimension d, the flat table (Rc·width[d],) of the 1-D mass bounds of interval i0[r, d] + j of
+    row r at position r·width[d] + j (positions past the last interval repeat it; they are never read).
+
+    ``needed``: per dimension the positions that will be read (the rows' candidate cells); only those are
+    evaluated and the others are left 0. The bounds are elementwise in the interval and the row, so the
+    entries read are bit for bit those of the full table (None: all of them; the plain grid reads every
+    one). On a refined partition the range of a row holds every distinct interval of every cell in its grid
+    intervals, most of which belong to no candidate of that row (Dubins, 5 × 3,680 splits, round 5: 47 per
+    row and dimension on average)."""
+    Rc = i0.shape[0]
+    t_lo: list[np.ndarray] = []
+    t_hi: list[np.ndarray] = []
+    for d in range(i0.shape[1]):  # loop over dimensions only
+        w = int(width[d])
+        if needed is None:
+            r = np.repeat(np.arange(Rc, dtype=np.int64), w)
+            where = None
+            jj = np.tile(np.arange(w, dtype=np.int64), Rc)
+        else:
+            mask = np.zeros(Rc * w, dtype=bool)
+            mask[needed[d]] = True
+            where = np.flatnonzero(mask)
+            r, jj = np.divmod(where, w) if w > 0 else (where, where)
+        j = np.minimum(i0[r, d] + jj, index.u_lo[d].shape[0] - 1)
+        lo_d, hi_d = _interval_bounds_from_sigma(
+            index.u_lo[d][j],
+            index.u_hi[d][j],
+            m_lo[r, d],
+            m_hi[r, d],
+            s_lo[r, d],
+            s_hi[r, d],
+            floor=0.0,  # a product of factors floored at TINY would not be a lower bound
+        )
+        if where is None:
+            t_lo.append(lo_d)
+            t_hi.append(hi_d)
+        else:
+            full_lo, full_hi = np.zeros(Rc * w), np.zeros(Rc * w)
+            full_lo[where], full_hi[where] = lo_d, hi_d
+            t_lo.append(full_lo)
+            t_hi.append(full_hi)
+    return t_lo, t_hi
+
+
 Candidates = tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray, int]
 
 
@@ -688,21 +730,11 @@ def _candidates_dense(
     return rk, ck, hk, lk, dropped_sum, dropped_cnt, int(n_valid.sum())
 
 
-def _candidates_gather(
-    index: _GridIndex,
-    N: int,
-    g0: np.ndarray,
-    g1: np.ndarray,
-    i0: np.ndarray,
-    width: np.ndarray,
-    t_lo: list[np.ndarray],
-    t_hi: list[np.ndarray],
-    truncation: float,
-) -> Candidates:
-    """Any partition: enumerate (row, grid cell) pairs of the index box, expand each grid cell to the
-    partition's cells inside it, and gather each cell's 1-D factors from the tables."""
+def _enumerate_candidates(index: _GridIndex, g0: np.ndarray, g1: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(row, cell) of every partition cell inside each row's grid index box [g0, g1]: the (row, grid cell)
+    pairs in C order of the box (last dimension fastest), each grid cell expanded to the partition's cells
+    inside it."""
     Rc, n = g0.shape
-    # enumerate (row, grid cell) pairs in C order of the grid index box (last dimension fastest)
     lens = g1 - g0 + 1
     n_gc = np.prod(lens, axis=1)
     rr = np.repeat(np.arange(Rc, dtype=np.int64), n_gc)
@@ -715,19 +747,31 @@ def _candidates_gather(
     flat = np.asarray(np.ravel_multi_index(tuple(gm.T), tuple(index.grid_shape)), dtype=np.int64)
     del gm, t
     if index.plain:
-        cell = flat
-    else:  # expand each grid cell to the partition cells inside it
-        cnt = index.grid_count[flat]
-        rr = np.repeat(rr, cnt)
-        first = np.repeat(index.grid_start[flat], cnt)
-        within = np.arange(rr.size, dtype=np.int64) - np.repeat(np.cumsum(cnt) - cnt, cnt)
-        cell = index.order[first + within]
-    del flat
+        return rr, flat
+    cnt = index.grid_count[flat]
+    rr = np.repeat(rr, cnt)
+    first = np.repeat(index.grid_start[flat], cnt)
+    within = np.arange(rr.size, dtype=np.int64) - np.repeat(np.cumsum(cnt) - cnt, cnt)
+    return rr, index.order[first + within]
 
+
+def _candidates_gather(
+    N: int,
+    Rc: int,
+    rr: np.ndarray,
+    cell: np.ndarray,
+    pos: list[np.ndarray],
+    t_lo: list[np.ndarray],
+    t_hi: list[np.ndarray],
+    truncation: float,
+) -> Candidates:
+    """Any partition: the candidates (rr, cell) of :func:`_enumerate_candidates`, each cell's 1-D factors
+    gathered from the tables at its positions ``pos[d]`` (:func:`_mass_tables`)."""
+    n = len(pos)
     # upper bounds first; lower bounds only for the kept successors
     hi_f = np.empty((n, rr.size))
     for d in range(n):
-        hi_f[d] = t_hi[d][rr * width[d] + (index.iv[cell, d] - i0[rr, d])]
+        hi_f[d] = t_hi[d][pos[d]]
     hi = np.minimum(np.prod(hi_f, axis=0) * (1.0 + REL_SPECIAL) + TINY, 1.0)  # Π of upper bounds, rounded up
     del hi_f
     keep = hi >= truncation
@@ -736,12 +780,11 @@ def _candidates_gather(
     rk, ck, hk = rr[keep], cell[keep], hi[keep]
     lo_f = np.empty((n, rk.size))
     for d in range(n):
-        lo_f[d] = t_lo[d][rk * width[d] + (index.iv[ck, d] - i0[rk, d])]
+        lo_f[d] = t_lo[d][pos[d][keep]]
     lk = np.minimum(np.prod(lo_f, axis=0) * (1.0 - REL_SPECIAL), 1.0)  # Π of lower bounds, rounded down
     del lo_f
-    if not index.plain:  # columns ascending within each row
-        o = np.argsort(rk * N + ck, kind="stable")
-        rk, ck, hk, lk = rk[o], ck[o], hk[o], lk[o]
+    o = np.argsort(rk * N + ck, kind="stable")  # columns ascending within each row
+    rk, ck, hk, lk = rk[o], ck[o], hk[o], lk[o]
     return rk, ck, hk, lk, dropped_sum, dropped_cnt, int(rr.size)
 
 

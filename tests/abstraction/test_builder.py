@@ -566,3 +566,40 @@ def test_the_budget_and_chunked_joins_leave_the_rows_unchanged(monkeypatch):
     many = build_abstraction(part, boxes, noise, ["u0", "u1"]).imdp
     for name in ("row_group", "row_ptr", "col", "lo", "hi"):
         np.testing.assert_array_equal(getattr(one, name), getattr(many, name), err_msg=name)
+
+
+def test_refined_rows_evaluate_only_the_intervals_their_candidates_read(small_grid: Partition,
+                                                                        monkeypatch: pytest.MonkeyPatch) -> None:
+    """On a refined partition the 1-D mass tables are evaluated only at the positions the rows' candidate
+    cells read (builder._mass_tables); the rows are bit for bit those of the full tables, and fewer intervals
+    are evaluated."""
+    from dkl2prism.abstraction import builder as B
+
+    rng = np.random.default_rng(5)
+    refined, parent = small_grid.split(np.array([3, 4, 11, 12, 20]), np.array([1, 0, 1, 0, 1]))
+    refined, parent2 = refined.split(np.array([refined.n_cells - 1, 2]), np.array([0, 1]))
+    boxes = made_up_boxes(refined, 2, rng)
+    noise = np.array([1e-3, 2e-3])
+    evaluated = {"needed": 0, "full": 0}
+    real = B._mass_tables
+
+    def counting(index, i0, width, m_lo, m_hi, s_lo, s_hi, needed, key="needed"):  # type: ignore[no-untyped-def]
+        t_lo, t_hi = real(index, i0, width, m_lo, m_hi, s_lo, s_hi, needed)
+        if needed is None:
+            evaluated[key] += sum(t.size for t in t_lo)
+        else:
+            evaluated[key] += sum(int(np.count_nonzero(np.bincount(p, minlength=t.size))) for p, t in zip(needed, t_lo))
+        return t_lo, t_hi
+
+    monkeypatch.setattr(B, "_mass_tables", counting)
+    fast = build_rows(refined, None, boxes, noise, 1e-6)
+
+    def full(index, i0, width, m_lo, m_hi, s_lo, s_hi, needed):  # type: ignore[no-untyped-def]
+        return counting(index, i0, width, m_lo, m_hi, s_lo, s_hi, None, key="full")
+
+    monkeypatch.setattr(B, "_mass_tables", full)
+    slow = build_rows(refined, None, boxes, noise, 1e-6)
+    for name in ("cells", "row_ptr", "col", "lo", "hi", "lump_hi"):
+        np.testing.assert_array_equal(getattr(fast, name), getattr(slow, name), err_msg=name)
+    assert 0 < evaluated["needed"] < evaluated["full"]
+    assert_rows_sound(assemble_imdp(refined, fast, ["a", "b"]), refined, boxes, noise, 10, rng)
