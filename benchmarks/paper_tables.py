@@ -28,20 +28,28 @@ from dkl2prism.summary import summary_table
 ROOT = Path(__file__).resolve().parents[1]
 
 EXPERIMENTS = {
-    # name: (spec, model kind, refinements, refine count[, synthesis.no_guarantee_action])
+    # name: (spec, model kind, refinements, refine count[, overrides]); overrides: "no_guarantee_action"
+    # (synthesis) and "grid_step" (abstraction)
     "sys2d-f-dkl": ("sys2d_phi2", "f-dkl", 2, 200),
     # issue 15: more, smaller rounds at about the same final size (1,673 states vs 1,123 after 2 × 200)
     "sys2d-s-dkl": ("sys2d_phi2", "s-dkl", 6, 150),
     "sys2d-s-dkl-2x200": ("sys2d_phi2", "s-dkl", 2, 200),
     "dubins-gp": ("dubins_phi1", "gp", 2, 10_000),
     "dubins-f-dkl": ("dubins_phi1", "f-dkl", 2, 10_000),
-    # issue 15: four rounds of 4,600 splits reach the same final size as two of 9,200 with less Q^? (8 of
-    # 2,300 do worse: BENCHMARKS.md)
-    "dubins-s-dkl": ("dubins_phi1", "s-dkl", 4, 4_600),
+    # issue 15: five rounds of 3,680 splits reach the same final size as two of 9,200 with less Q^? (on the
+    # spec's grid 4 of 4,600: 8.01 % against 7.92 %; on the paper's grid 8 of 2,300 did worse than 4 of
+    # 4,600: BENCHMARKS.md)
+    "dubins-s-dkl": ("dubins_phi1", "s-dkl", 5, 3_680),
+    "dubins-s-dkl-4x4600": ("dubins_phi1", "s-dkl", 4, 4_600),
+    # the paper's grid (0.125, 0.125, 0.05) instead of the spec's (0.25, 0.0625, 0.05): the same 25,600 cells
+    "dubins-s-dkl-paper-grid": ("dubins_phi1", "s-dkl", 4, 4_600, {"grid_step": (0.125, 0.125, 0.05)}),
     "dubins-s-dkl-2x9200": ("dubins_phi1", "s-dkl", 2, 9_200),
     # the paper's tool's rule where no action guarantees anything (lowest action index): its accounting
-    "dubins-s-dkl-lowest": ("dubins_phi1", "s-dkl", 2, 9_200, "lowest"),
-    "sys5d-s-dkl": ("sys5d_phi1", "s-dkl", 2, 10_700),
+    "dubins-s-dkl-lowest": ("dubins_phi1", "s-dkl", 2, 9_200, {"no_guarantee_action": "lowest"}),
+    # issue 15: with decoupled bounds (the spec's [synthesis]) two rounds of 5,350 splits reach the target at
+    # 31,870 states; rounds of 10,700 would make the decoupled step's slot tensors about 4× larger
+    "sys5d-s-dkl": ("sys5d_phi1", "s-dkl", 2, 5_350),
+    "sys5d-s-dkl-2x10700": ("sys5d_phi1", "s-dkl", 2, 10_700),
 }
 
 
@@ -59,11 +67,15 @@ def main() -> None:
     for name in args.only.split(","):
         if name not in EXPERIMENTS:
             sys.exit(f"unknown experiment {name!r}; known: {', '.join(EXPERIMENTS)}")
-        spec, kind, n_ref, count, *rule = EXPERIMENTS[name]
+        spec, kind, n_ref, count, *extra = EXPERIMENTS[name]
         task = load_task(ROOT / "specs" / f"{spec}.toml").with_model_kind(kind)
-        if rule:
-            task = replace(task, method=replace(task.method, synthesis=replace(task.synthesis,
-                                                                          no_guarantee_action=rule[0])))
+        overrides = extra[0] if extra else {}
+        if "no_guarantee_action" in overrides:
+            task = replace(task, method=replace(task.method, synthesis=replace(
+                task.synthesis, no_guarantee_action=overrides["no_guarantee_action"])))
+        if "grid_step" in overrides:
+            task = replace(task, method=replace(task.method, abstraction=replace(
+                task.abstraction, grid_step=tuple(overrides["grid_step"]))))
         task = task.with_refinement(n_ref if args.refinements is None else args.refinements, count)
         if args.workers:
             task = task.with_compute(scheduler="local", workers=args.workers)
@@ -89,6 +101,7 @@ def main() -> None:
         result = dict(run.summary)
         result["wall_s"] = wall
         result["compute"] = {"scheduler": task.compute.scheduler, "workers": task.compute.workers}
+        result["grid_step"] = task.grid_step.tolist()  # the initial grid (a method setting the summary omits)
         result["peak_rss_gb"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1e6
         result["machine"] = f"{platform.machine()}, {__import__('os').cpu_count()} cores, {platform.python_version()}"
         if args.validate:

@@ -24,3 +24,5 @@ def lock_held_by_another_process(run_dir: Path) -> Iterator[subprocess.Popen[str
     finally:
         holder.kill()
         holder.wait()
+        if holder.stdout is not None:  # else its garbage collection warns later, in whichever test runs then
+            holder.stdout.close()

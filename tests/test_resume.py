@@ -655,3 +655,5 @@ def test_ctrl_c_ends_a_long_storm_query_within_two_seconds(tmp_path: Path) -> No
         if proc.poll() is None:
             proc.kill()
             proc.wait()
+        if proc.stdout is not None:  # else its garbage collection warns later, in whichever test runs then
+            proc.stdout.close()

@@ -48,10 +48,13 @@ rule 30.62 / 19.87 %; vol·h alone (no look-ahead) 30.89 / 19.43 %; look-ahead +
 6,000 then 12,403: 30.94 / 20.02 %, round 2 had only 10,685 undecided cells), a multi-step look-ahead
 (each split cell standing in for its parent with its worse child's p̌: 28.31 / 19.08 %), 2×2 splits
 where no binary split decides anything but a quarter split does (look-ahead over the quarters, ranked
-per added state: 25.27 / 18.49 %, for three times the look-ahead time). What limits
-it: the posterior-mean box in x1 keeps a floor of ≈ 0.08 however small the cell (0.087 wide for a
-box 0.0156 wide in x1, 0.21 for a whole cell against a true image 0.126 wide), so splitting in x1
-decides little and the images of most cells overlap ≥ 2 successor cells per dimension. 2D φ2, 200
+per added state: 25.27 / 18.49 %, for three times the look-ahead time). What limited it then: the
+posterior-mean box in x1 kept a floor of ≈ 0.08 however small the cell (0.087 wide for a box 0.0156 wide
+in x1, 0.21 for a whole cell against a true image 0.126 wide). With the linear part of the network (now
+the default) the floor is gone: 0.134 / 0.069 / 0.038 / 0.022 for boxes 0.125 / 0.0625 / 0.031 / 0.0156
+wide in x1, against sampled ranges of the mean 0.129 / 0.067 / 0.036 / 0.021 (action 3, one box at
+(3, 1.3, 0.1), 2026-12-18); but a step moves the car ≈ 1 along x1 whatever x1 is, so splitting in x1
+still decides little, and the initial grid is now coarser in x1 and finer in x2 (specs/dubins_phi1.toml). 2D φ2, 200
 cells a round (initial 20.12 %): 17.92 / 16.19 % with β, 17.14 / 8.54 % with the boundary split rule,
 17.24 / 8.74 % with vol·h alone, 9.91 / 7.74 % with the look-ahead (round 2 found only 197 undecided
 cells). The look-ahead costs ≈ 20–40 s a round on Dubins (2 cores; rows of 3 × 2 halves of every
