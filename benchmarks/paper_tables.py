@@ -42,7 +42,7 @@ EXPERIMENTS = {
     "dubins-s-dkl": ("dubins_phi1", "s-dkl", 5, 3_680),
     "dubins-s-dkl-4x4600": ("dubins_phi1", "s-dkl", 4, 4_600),
     # the paper's grid (0.125, 0.125, 0.05) instead of the spec's (0.25, 0.0625, 0.05): the same 25,600 cells
-    "dubins-s-dkl-paper-grid": ("dubins_phi1", "s-dkl", 4, 4_600, {"grid_step": (0.125, 0.125, 0.05)}),
+    "dubins-s-dkl-paper-grid": ("dubins_phi1", "s-dkl", 5, 3_680, {"grid_step": (0.125, 0.125, 0.05)}),
     "dubins-s-dkl-2x9200": ("dubins_phi1", "s-dkl", 2, 9_200),
     # the paper's tool's rule where no action guarantees anything (lowest action index): its accounting
     "dubins-s-dkl-lowest": ("dubins_phi1", "s-dkl", 2, 9_200, {"no_guarantee_action": "lowest"}),
