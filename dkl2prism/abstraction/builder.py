@@ -647,35 +647,30 @@ def _mass_tables(
     Rc = i0.shape[0]
     t_lo: list[np.ndarray] = []
     t_hi: list[np.ndarray] = []
+    last = [u.shape[0] - 1 for u in index.u_lo]
     for d in range(i0.shape[1]):  # loop over dimensions only
         w = int(width[d])
-        if needed is None:
-            r = np.repeat(np.arange(Rc, dtype=np.int64), w)
-            where = None
-            jj = np.tile(np.arange(w, dtype=np.int64), Rc)
-        else:
-            mask = np.zeros(Rc * w, dtype=bool)
-            mask[needed[d]] = True
-            where = np.flatnonzero(mask)
-            r, jj = np.divmod(where, w) if w > 0 else (where, where)
-        j = np.minimum(i0[r, d] + jj, index.u_lo[d].shape[0] - 1)
+        if needed is None:  # the whole (Rc, w) table, the row's parameters broadcast along it
+            j = np.minimum(i0[:, d, None] + np.arange(w), last[d])
+            lo_d, hi_d = _interval_bounds_from_sigma(
+                index.u_lo[d][j], index.u_hi[d][j], m_lo[:, d, None], m_hi[:, d, None], s_lo[:, d, None],
+                s_hi[:, d, None], floor=0.0,  # a product of factors floored at TINY would not be a lower bound
+            )
+            t_lo.append(lo_d.reshape(-1))
+            t_hi.append(hi_d.reshape(-1))
+            continue
+        mask = np.zeros(Rc * w, dtype=bool)
+        mask[needed[d]] = True
+        where = np.flatnonzero(mask)
+        r, jj = np.divmod(where, w)
+        j = np.minimum(i0[r, d] + jj, last[d])
         lo_d, hi_d = _interval_bounds_from_sigma(
-            index.u_lo[d][j],
-            index.u_hi[d][j],
-            m_lo[r, d],
-            m_hi[r, d],
-            s_lo[r, d],
-            s_hi[r, d],
-            floor=0.0,  # a product of factors floored at TINY would not be a lower bound
+            index.u_lo[d][j], index.u_hi[d][j], m_lo[r, d], m_hi[r, d], s_lo[r, d], s_hi[r, d], floor=0.0,
         )
-        if where is None:
-            t_lo.append(lo_d)
-            t_hi.append(hi_d)
-        else:
-            full_lo, full_hi = np.zeros(Rc * w), np.zeros(Rc * w)
-            full_lo[where], full_hi[where] = lo_d, hi_d
-            t_lo.append(full_lo)
-            t_hi.append(full_hi)
+        full_lo, full_hi = np.zeros(Rc * w), np.zeros(Rc * w)
+        full_lo[where], full_hi[where] = lo_d, hi_d
+        t_lo.append(full_lo)
+        t_hi.append(full_hi)
     return t_lo, t_hi
 
 

@@ -576,8 +576,8 @@ def test_refined_rows_evaluate_only_the_intervals_their_candidates_read(small_gr
     from dkl2prism.abstraction import builder as B
 
     rng = np.random.default_rng(5)
-    refined, parent = small_grid.split(np.array([3, 4, 11, 12, 20]), np.array([1, 0, 1, 0, 1]))
-    refined, parent2 = refined.split(np.array([refined.n_cells - 1, 2]), np.array([0, 1]))
+    refined, _ = small_grid.split(np.array([3, 4, 11, 12, 20]), np.array([1, 0, 1, 0, 1]))
+    refined, _ = refined.split(np.array([refined.n_cells - 1, 2]), np.array([0, 1]))
     boxes = made_up_boxes(refined, 2, rng)
     noise = np.array([1e-3, 2e-3])
     evaluated = {"needed": 0, "full": 0}
